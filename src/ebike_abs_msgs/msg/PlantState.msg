@@ -1,0 +1,30 @@
+# Full state of the simulated front-wheel braking plant (thesis eq. 2.1) and derived signals.
+# Sign convention: x forward, z up; braking force and deceleration are negative.
+
+std_msgs/Header header                # stamp: simulated time of this state
+uint64 step                           # control-period index k of the lock-step handshake
+
+# the 9 states of eq. 2.1
+float64 position_m                    # x: distance travelled since the start of the episode
+float64 speed_mps                     # v_x: bike speed
+float64 wheel_speed_radps             # omega: front wheel angular speed
+float64 sprung_displacement_m         # z_s: sprung mass, from static equilibrium, up positive
+float64 unsprung_displacement_m       # z_u: unsprung mass, from static equilibrium, up positive
+float64 sprung_velocity_mps           # v_s = dz_s/dt
+float64 unsprung_velocity_mps         # v_u = dz_u/dt
+float64 relaxed_slip                  # kappa: relaxed longitudinal slip (eq. 2.10), -1 = locked
+float64 caliper_pressure_bar          # P_caliper
+
+# derived signals
+float64 wheel_angle_rad               # integral of omega since the start (drives the tone wheel)
+float64 kinematic_slip                # (omega R - v_x) / v_x (eq. 2.9)
+float64 longitudinal_force_n          # F_x (eq. 2.13), negative when braking
+float64 normal_force_n                # F_z_total (eq. 2.15), never negative
+float64 load_transfer_n               # Delta F_z (eq. 2.8), positive when braking
+float64 brake_torque_nm               # T_brake (eq. 2.16)
+float64 road_height_m                 # z_r under the tyre
+float64 lever_pressure_bar            # P_master: the rider's lever (master cylinder) pressure
+float64 acceleration_mps2             # dv_x/dt
+bool hold_valve_open                  # valve states the plant integrated over the last period
+bool release_valve_open
+bool finished                         # stop speed reached or max duration elapsed

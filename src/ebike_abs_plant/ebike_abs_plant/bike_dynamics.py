@@ -1,0 +1,238 @@
+"""Front-wheel braking dynamics of the e-bike: the 9-state model of thesis chapter 2.
+
+State (eq. 2.1), one row per episode, columns ``S_*``::
+
+    x, v_x, omega, z_s, z_u, v_s, v_u, kappa (relaxed slip), P_caliper, wheel angle
+
+The wheel angle (the integral of omega) is not one of the thesis's 9 states; it is carried along
+because a tone-wheel sensor sees the wheel's angle, not its speed.
+
+Sign convention (the thesis mixes signs; this is the one used throughout the project):
+
+* x and v_x point forward; braking makes ``F_x < 0`` and ``a_x = dv_x/dt < 0`` (eq. 2.3).
+* Kinematic slip ``s = (omega R - v_x) / v_x`` (eq. 2.9) is negative when braking, -1 when locked.
+* Wheel, eq. 2.4: ``J domega/dt = -b_r omega - (F_x R + M_r) + T_b tanh(-omega / omega_s)``:
+  a braking ``F_x < 0`` spins the wheel up, the brake torque ``T_b = c_T P`` (eq. 2.16) spins it
+  down. ``omega_s`` (1 rad/s, the thesis's implicit scale) smooths the torque near standstill, so a
+  "locked" wheel creeps at a fraction of a rad/s instead of reaching exactly 0.
+* z is up, measured from static equilibrium. Quasi-static load transfer
+  ``dF_z = h_G m (-a_x) / L`` (eq. 2.8, ``= h_G m |a_x| / L`` when braking) pushes the sprung mass
+  down (eq. 2.5); it reaches the tyre only through the suspension and the tyre spring, so the
+  normal load is ``F_z = max(0, m g lambda + k_t (z_r - z_u))`` (eq. 2.7, 2.14-2.15: the thesis's
+  ``k_t (z_u - z_r)`` with compression counted positive). It is counted once, never added to F_z
+  directly as well. In steady braking ``z_u`` sinks by ``dF_z / k_t`` and F_z grows by dF_z.
+* Relaxed slip (eq. 2.10-2.11): ``dkappa/dt = (s - kappa) / tau`` with ``tau = L_rel / v_x``.
+  The thesis writes ``tau = L_rel / (omega R)``; that is the same at free rolling (0.14 ms at
+  25 km/h) but infinite for a locked wheel, which would freeze the tyre force at lock-up. The
+  relaxation length is a distance travelled by the contact patch over the road, so v_x is used.
+
+Integration, one fixed step ``h`` (a divisor of the control period):
+
+* relaxed slip: exact exponential update toward the new kinematic slip, stable for any h;
+* wheel speed: linearly implicit Euler on the stiff terms (brake-torque smoothing, axle damping and
+  the tyre-force slope seen through the relaxed slip), explicit in the rest;
+* speed, position, suspension: semi-implicit (symplectic) Euler; caliper pressure:
+  :func:`ebike_abs_plant.hydraulics.caliper_pressure_step`.
+
+The bike is at rest once v_x reaches 0 (the tyre cannot push it backwards).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ebike_abs_plant.hydraulics import caliper_pressure_step
+from ebike_abs_plant.jit import njit
+from ebike_abs_plant.parameters import (
+    P_AXLE_DAMPING,
+    P_COG_HEIGHT,
+    P_DAMPING,
+    P_INERTIA,
+    P_MASS,
+    P_PRESSURE_RATE,
+    P_RADIUS,
+    P_RELAXATION,
+    P_ROLLING_TORQUE,
+    P_SMOOTHING,
+    P_SPRING,
+    P_SPRUNG_MASS,
+    P_STATIC_LOAD,
+    P_TORQUE_PER_BAR,
+    P_TYRE_STIFFNESS,
+    P_UNSPRUNG_MASS,
+    P_WHEELBASE,
+)
+from ebike_abs_plant.road import height_at
+from ebike_abs_plant.tyre import friction_coefficient, friction_slope
+
+# state columns
+S_POSITION = 0
+S_SPEED = 1
+S_WHEEL_SPEED = 2
+S_SPRUNG_Z = 3
+S_UNSPRUNG_Z = 4
+S_SPRUNG_V = 5
+S_UNSPRUNG_V = 6
+S_RELAXED_SLIP = 7
+S_PRESSURE = 8
+S_WHEEL_ANGLE = 9
+STATE_COUNT = 10
+
+# derived-output columns
+O_KINEMATIC_SLIP = 0
+O_FX = 1
+O_FZ = 2
+O_LOAD_TRANSFER = 3
+O_TORQUE = 4
+O_ROAD_HEIGHT = 5
+O_ACCELERATION = 6
+OUTPUT_COUNT = 7
+
+SPEED_FLOOR_MPS = 0.1  # denominators of slip and tau never go below this
+
+
+def initial_state(speeds_mps: np.ndarray, wheel_radius_m: float) -> np.ndarray:
+    """State of shape (N, STATE_COUNT): free rolling at ``speeds_mps`` (N,), no pressure."""
+    speeds = np.asarray(speeds_mps, dtype=float).reshape(-1)
+    state = np.zeros((speeds.size, STATE_COUNT))
+    state[:, S_SPEED] = speeds
+    state[:, S_WHEEL_SPEED] = speeds / wheel_radius_m
+    return state
+
+
+@njit
+def kinematic_slip(wheel_speed_radps: float, speed_mps: float, radius_m: float) -> float:
+    """Eq. 2.9, ``(omega R - v_x) / v_x``, with v_x floored at SPEED_FLOOR_MPS."""
+    return (wheel_speed_radps * radius_m - speed_mps) / max(speed_mps, SPEED_FLOOR_MPS)
+
+
+@njit
+def _normal_load(i, state, road_profiles, road_spacing_m, params):
+    road = height_at(state[i, S_POSITION], road_profiles[i], road_spacing_m)
+    deflection_force = params[P_TYRE_STIFFNESS] * (road - state[i, S_UNSPRUNG_Z])
+    return max(0.0, params[P_STATIC_LOAD] + deflection_force), road
+
+
+@njit
+def _substep(i, state, lever_bar, hold_open, release_open, tyres, road_profiles, spacing, p, h):
+    """Advance episode ``i`` by one integration step ``h`` (see the module docstring)."""
+    speed = state[i, S_SPEED]
+    omega = state[i, S_WHEEL_SPEED]
+    relaxed = state[i, S_RELAXED_SLIP]
+    fz, road = _normal_load(i, state, road_profiles, spacing, p)
+    tyre = tyres[i]
+    fx = fz * friction_coefficient(relaxed, tyre)
+    torque = p[P_TORQUE_PER_BAR] * state[i, S_PRESSURE]
+    accel = fx / p[P_MASS]
+    load_transfer = p[P_COG_HEIGHT] * p[P_MASS] * (-accel) / p[P_WHEELBASE]
+    radius = p[P_RADIUS]
+
+    # wheel (eq. 2.4), linearly implicit in omega for its stiff terms
+    smoothing = math.tanh(-omega / p[P_SMOOTHING])
+    omega_dot = (
+        -p[P_AXLE_DAMPING] * omega - (fx * radius + p[P_ROLLING_TORQUE]) + torque * smoothing
+    ) / p[P_INERTIA]
+    slip_speed = max(speed, SPEED_FLOOR_MPS)
+    relax_fraction = 1.0 - math.exp(-h * slip_speed / p[P_RELAXATION])
+    tyre_slope = max(friction_slope(relaxed, tyre), 0.0) * fz
+    stiffness = (
+        p[P_AXLE_DAMPING]
+        + torque * (1.0 - smoothing * smoothing) / p[P_SMOOTHING]
+        + tyre_slope * radius * radius / slip_speed * relax_fraction
+    ) / p[P_INERTIA]
+    new_omega = omega + h * omega_dot / (1.0 + h * stiffness)
+
+    # longitudinal motion (eq. 2.3); at rest the tyre cannot push the bike backwards
+    new_speed = max(speed + h * accel, 0.0)
+    state[i, S_POSITION] += 0.5 * h * (speed + new_speed)
+    state[i, S_WHEEL_ANGLE] += 0.5 * h * (omega + new_omega)
+
+    # quarter-car vertical dynamics (eq. 2.5-2.6), symplectic Euler
+    suspension = p[P_SPRING] * (state[i, S_SPRUNG_Z] - state[i, S_UNSPRUNG_Z]) + p[P_DAMPING] * (
+        state[i, S_SPRUNG_V] - state[i, S_UNSPRUNG_V]
+    )
+    tyre_spring = p[P_TYRE_STIFFNESS] * (state[i, S_UNSPRUNG_Z] - road)
+    state[i, S_SPRUNG_V] += h * (-suspension - load_transfer) / p[P_SPRUNG_MASS]
+    state[i, S_UNSPRUNG_V] += h * (suspension - tyre_spring) / p[P_UNSPRUNG_MASS]
+    state[i, S_SPRUNG_Z] += h * state[i, S_SPRUNG_V]
+    state[i, S_UNSPRUNG_Z] += h * state[i, S_UNSPRUNG_V]
+
+    # relaxed slip (eq. 2.10-2.11), exact exponential toward the new kinematic slip
+    target = kinematic_slip(new_omega, new_speed, radius)
+    decay = math.exp(-h * new_speed / p[P_RELAXATION])
+    state[i, S_RELAXED_SLIP] = target + (relaxed - target) * decay
+
+    state[i, S_SPEED] = new_speed
+    state[i, S_WHEEL_SPEED] = new_omega
+    state[i, S_PRESSURE] = caliper_pressure_step(
+        state[i, S_PRESSURE], lever_bar, hold_open, release_open, p[P_PRESSURE_RATE], h
+    )
+
+
+@njit
+def update_outputs(i, state, outputs, tyres, road_profiles, road_spacing_m, params):
+    """Derived signals of episode ``i`` (columns ``O_*``) from its current state."""
+    fz, road = _normal_load(i, state, road_profiles, road_spacing_m, params)
+    fx = fz * friction_coefficient(state[i, S_RELAXED_SLIP], tyres[i])
+    accel = fx / params[P_MASS]
+    outputs[i, O_KINEMATIC_SLIP] = kinematic_slip(
+        state[i, S_WHEEL_SPEED], state[i, S_SPEED], params[P_RADIUS]
+    )
+    outputs[i, O_FX] = fx
+    outputs[i, O_FZ] = fz
+    outputs[i, O_LOAD_TRANSFER] = params[P_COG_HEIGHT] * params[P_MASS] * (-accel) / params[
+        P_WHEELBASE
+    ]
+    outputs[i, O_TORQUE] = params[P_TORQUE_PER_BAR] * state[i, S_PRESSURE]
+    outputs[i, O_ROAD_HEIGHT] = road
+    outputs[i, O_ACCELERATION] = accel if state[i, S_SPEED] > 0.0 else 0.0
+
+
+@njit
+def advance_episode(
+    i, state, outputs, lever_bar, hold_open, release_open, tyres, road_profiles, spacing, params,
+    period_s, substeps,
+):
+    """Advance episode ``i`` over one control period of ``substeps`` equal steps.
+
+    The inputs (lever pressure, valve states) are held over the period, as the lock-step graph
+    and the batch runner both do. A bike at rest stays at rest.
+    """
+    if state[i, S_SPEED] > 0.0:
+        h = period_s / substeps
+        for _ in range(substeps):
+            _substep(
+                i, state, lever_bar, hold_open, release_open, tyres, road_profiles, spacing,
+                params, h,
+            )
+            if state[i, S_SPEED] <= 0.0:
+                break
+    update_outputs(i, state, outputs, tyres, road_profiles, spacing, params)
+
+
+@njit
+def advance(
+    state, outputs, active, lever_bar, hold_open, release_open, tyres, road_profiles, spacing,
+    params, period_s, substeps,
+):
+    """Advance every active episode over one control period.
+
+    Parameters
+    ----------
+    state : (N, STATE_COUNT) float64, updated in place
+    outputs : (N, OUTPUT_COUNT) float64, updated in place
+    active : (N,) bool, episodes to advance
+    lever_bar, hold_open, release_open : (N,) lever pressure [bar] and valve states
+    tyres : (N, 4) Magic Formula coefficients (B, C, D, E) per episode
+    road_profiles : (N, M) road heights [m] every ``spacing`` metres
+    params : (BIKE_PARAM_COUNT,) from :meth:`BikeParams.as_array`
+    period_s : control period; substeps : integration steps per period
+    """
+    for i in range(state.shape[0]):
+        if active[i]:
+            advance_episode(
+                i, state, outputs, lever_bar[i], hold_open[i], release_open[i], tyres,
+                road_profiles, spacing, params, period_s, substeps,
+            )

@@ -1,0 +1,136 @@
+"""Typed model parameters of the e-bike (thesis table 2.3) loaded from ``config/bike.yaml``.
+
+The numerical kernels take parameters as one float64 vector; :meth:`BikeParams.as_array` builds it
+and the ``P_*`` constants index it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ebike_abs_plant.config import bounded, config_path, from_mapping, load_yaml
+
+PACKAGE = 'ebike_abs_plant'
+
+
+@dataclass(frozen=True)
+class VehicleParams:
+    """Mass, geometry and wheel of the bike with its rider (table 2.3)."""
+
+    total_mass_kg: float = bounded(0.0, strict_min=True)
+    gravity_mps2: float = bounded(0.0, strict_min=True)
+    front_weight_fraction: float = bounded(0.0, 1.0, strict_min=True)
+    sprung_mass_kg: float = bounded(0.0, strict_min=True)
+    unsprung_mass_kg: float = bounded(0.0, strict_min=True)
+    cog_height_m: float = bounded(0.0)
+    wheelbase_m: float = bounded(0.0, strict_min=True)
+    wheel_radius_m: float = bounded(0.0, strict_min=True)
+    wheel_inertia_kgm2: float = bounded(0.0, strict_min=True)
+    rolling_torque_nm: float = bounded(0.0)
+    axle_damping_nms: float = bounded(0.0)
+    torque_smoothing_radps: float = bounded(0.0, strict_min=True)
+
+
+@dataclass(frozen=True)
+class SuspensionParams:
+    """Quarter-car suspension, tyre vertical stiffness and tyre relaxation (eq. 2.5-2.6, 2.11)."""
+
+    spring_stiffness_npm: float = bounded(0.0, strict_min=True)
+    damping_nspm: float = bounded(0.0)
+    tyre_stiffness_npm: float = bounded(0.0, strict_min=True)
+    relaxation_length_m: float = bounded(0.0, strict_min=True)
+
+
+@dataclass(frozen=True)
+class BrakeParams:
+    """Hydraulic caliper and pads (eq. 2.16)."""
+
+    pressure_rate_barps: float = bounded(0.0, strict_min=True)
+    piston_radius_m: float = bounded(0.0, strict_min=True)
+    disc_effective_radius_m: float = bounded(0.0, strict_min=True)
+    pad_friction: float = bounded(0.0, strict_min=True)
+    pad_count: int = bounded(1)
+
+    @property
+    def torque_per_bar_nm(self) -> float:
+        """Brake torque per bar of caliper pressure, eq. 2.16: 1e5 mu pi B_a^2 R_m N_pads / 4."""
+        return (
+            1e5
+            * self.pad_friction
+            * math.pi
+            * self.piston_radius_m**2
+            * self.disc_effective_radius_m
+            * self.pad_count
+            / 4.0
+        )
+
+
+# indices into BikeParams.as_array()
+P_MASS = 0
+P_GRAVITY = 1
+P_STATIC_LOAD = 2
+P_SPRUNG_MASS = 3
+P_UNSPRUNG_MASS = 4
+P_COG_HEIGHT = 5
+P_WHEELBASE = 6
+P_RADIUS = 7
+P_INERTIA = 8
+P_ROLLING_TORQUE = 9
+P_AXLE_DAMPING = 10
+P_SMOOTHING = 11
+P_SPRING = 12
+P_DAMPING = 13
+P_TYRE_STIFFNESS = 14
+P_RELAXATION = 15
+P_PRESSURE_RATE = 16
+P_TORQUE_PER_BAR = 17
+BIKE_PARAM_COUNT = 18
+
+
+@dataclass(frozen=True)
+class BikeParams:
+    """All plant parameters of table 2.3."""
+
+    vehicle: VehicleParams
+    suspension: SuspensionParams
+    brake: BrakeParams
+
+    @property
+    def static_front_load_n(self) -> float:
+        """Static front normal load F_z0 = m g lambda (eq. 2.7)."""
+        v = self.vehicle
+        return v.total_mass_kg * v.gravity_mps2 * v.front_weight_fraction
+
+    def as_array(self) -> np.ndarray:
+        """Parameters as the float64 vector of shape (BIKE_PARAM_COUNT,) the kernels read."""
+        v, s, b = self.vehicle, self.suspension, self.brake
+        values = np.zeros(BIKE_PARAM_COUNT)
+        values[P_MASS] = v.total_mass_kg
+        values[P_GRAVITY] = v.gravity_mps2
+        values[P_STATIC_LOAD] = self.static_front_load_n
+        values[P_SPRUNG_MASS] = v.sprung_mass_kg
+        values[P_UNSPRUNG_MASS] = v.unsprung_mass_kg
+        values[P_COG_HEIGHT] = v.cog_height_m
+        values[P_WHEELBASE] = v.wheelbase_m
+        values[P_RADIUS] = v.wheel_radius_m
+        values[P_INERTIA] = v.wheel_inertia_kgm2
+        values[P_ROLLING_TORQUE] = v.rolling_torque_nm
+        values[P_AXLE_DAMPING] = v.axle_damping_nms
+        values[P_SMOOTHING] = v.torque_smoothing_radps
+        values[P_SPRING] = s.spring_stiffness_npm
+        values[P_DAMPING] = s.damping_nspm
+        values[P_TYRE_STIFFNESS] = s.tyre_stiffness_npm
+        values[P_RELAXATION] = s.relaxation_length_m
+        values[P_PRESSURE_RATE] = b.pressure_rate_barps
+        values[P_TORQUE_PER_BAR] = b.torque_per_bar_nm
+        return values
+
+
+def load_bike_params(path: str | Path | None = None) -> BikeParams:
+    """Load :class:`BikeParams` from ``path`` (default: the installed ``config/bike.yaml``)."""
+    path = Path(path) if path is not None else config_path(PACKAGE, 'bike.yaml')
+    return from_mapping(BikeParams, load_yaml(path), str(path))

@@ -6,3 +6,4 @@ teeth_per_revolution: 48            # tone-wheel tooth count
 edge_timer_resolution_s: 1.0e-6     # timestamp resolution of a tooth edge
 edge_jitter_s: 0.0                  # standard deviation of edge-time noise
 latency_s: 0.0                      # delay from measurement to output (whole sample periods)
+speed_noise_radps: 0.0             # ideal mode: white noise on the speed (standard deviation)

@@ -5,10 +5,23 @@ from pathlib import Path
 from setuptools import find_packages, setup
 
 package_name = 'ebike_abs_tuner'
-# The model parameters have one home, the workspace's config/ directory; each package installs
-# the files it owns into share/<package>/config.
-config_dir = Path('..', '..', 'config')
-config_files = [str(config_dir / name) for name in ('ga.yaml', 'scenarios.yaml',)]
+# The model parameters have one home, the repository's config/ directory. This package's
+# config/ is a symlink to it (../../config), so the same relative paths work in the source tree
+# and in colcon's build tree, with and without --symlink-install. Each package installs the files
+# it owns into share/<package>/config; a listed file that does not exist stops the build.
+config_files = [
+    'config/' + name
+    for name in (
+        'ga.yaml',
+        'scenarios.yaml',
+    )
+]
+missing = [f for f in config_files if not Path(f).is_file()]
+if missing:
+    raise FileNotFoundError(
+        f'{package_name}: config files listed in setup.py do not exist: {", ".join(missing)} '
+        f'(looked in {Path("config").resolve()}, which must be the repository\'s config/)'
+    )
 
 setup(
     name=package_name,
@@ -17,7 +30,9 @@ setup(
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),
-        ('share/' + package_name + '/config', [f for f in config_files if Path(f).exists()]),
+        ('share/' + package_name + '/config', config_files),
+        # lib/<package> holds the executables `ros2 run` finds; create it even before there are any
+        ('lib/' + package_name, []),
     ],
     install_requires=['setuptools'],
     zip_safe=True,

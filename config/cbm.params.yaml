@@ -1,0 +1,5 @@
+# PLACEHOLDER: filled in by the plant/controller/tuner work.
+# ROS 2 parameters file of the cbm node (ros2 run ... --ros-args --params-file cbm.params.yaml).
+# Created empty so the workspace builds; setup.py fails the build if a listed config file is missing.
+/**:
+  ros__parameters: {}

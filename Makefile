@@ -12,6 +12,9 @@ export PYTHONDONTWRITEBYTECODE := 1
 SOURCE_VENV := source $(VENV)/local_setup.bash
 SOURCE_WS := source $(CURDIR)/install/setup.bash
 PACKAGE_FILES := $(shell find src config -type f -not -path '*/__pycache__/*' 2>/dev/null)
+# the main job, where `ros2 run ebike_abs_tuner braking_test` finds it
+BRAKING_TEST := $(CURDIR)/install/ebike_abs_tuner/lib/ebike_abs_tuner/braking_test
+LINT_PATHS := src test bench
 
 DEMO_ARGS ?=
 PYTEST_ARGS ?=
@@ -20,7 +23,8 @@ PYTEST_ARGS ?=
 
 setup: $(VENV)/.requirements.sha256
 
-$(VENV)/.requirements.sha256: requirements/workspace.txt requirements/constraints.txt tools/bootstrap_venv.sh
+$(VENV)/.requirements.sha256: requirements/workspace.txt requirements/constraints.txt \
+		tools/bootstrap_venv.sh tools/check_prerequisites.sh
 	PYTHON=$(PYTHON) tools/bootstrap_venv.sh $(VENV)
 
 build: install/.built
@@ -31,19 +35,26 @@ install/.built: $(VENV)/.requirements.sha256 $(PACKAGE_FILES)
 	touch $@
 
 demo: build
-	$(SOURCE_WS) && ebike_abs_demo $(DEMO_ARGS)
+	@if [ -x $(BRAKING_TEST) ]; then \
+	  $(SOURCE_WS) && $(BRAKING_TEST) $(DEMO_ARGS); \
+	else \
+	  echo "[demo] The main job (ebike_abs_tuner braking_test) is not built yet:"; \
+	  echo "[demo] $(BRAKING_TEST) does not exist. Running the interface tests instead."; \
+	  $(SOURCE_WS) && python -m pytest test/test_interfaces.py -q; \
+	fi
 
+# pytest's exit code is make's: any failure, and "no tests collected" (5), fail the run
 test: build
-	$(SOURCE_WS) && ruff check src test bench && python -m pytest test $(PYTEST_ARGS)
+	$(SOURCE_WS) && python -m pytest $(PYTEST_ARGS)
 
 lint: $(VENV)/.requirements.sha256
-	$(SOURCE_VENV) && ruff check src test bench && ruff format --check src test bench
+	$(SOURCE_VENV) && ruff check $(LINT_PATHS) && ruff format --check $(LINT_PATHS)
 
 format: $(VENV)/.requirements.sha256
-	$(SOURCE_VENV) && ruff format src test bench && ruff check --fix src test bench
+	$(SOURCE_VENV) && ruff format $(LINT_PATHS) && ruff check --fix $(LINT_PATHS)
 
 bench: build
-	$(SOURCE_WS) && for b in bench/*.py; do python "$$b"; done
+	$(SOURCE_WS) && shopt -s nullglob && for b in bench/*.py; do python "$$b"; done
 
 shell: build
 	$(SOURCE_WS) && PS1='(ebike-abs) \w$$ ' bash --norc -i

@@ -26,7 +26,9 @@ fi
 # include directories; point them at this interpreter's.
 py_include=$("$venv/bin/python" -c 'import sysconfig; print(sysconfig.get_paths()["include"])')
 np_include=$("$venv/bin/python" -c 'import numpy; print(numpy.get_include())')
-grep -rl --include='*.cmake' '/opt/python/cp311-cp311' "$venv/share" 2>/dev/null | while read -r f; do
+# (grep exits 1 once every file is rewritten: a second run has nothing to do)
+{ grep -rl --include='*.cmake' '/opt/python/cp311-cp311' "$venv/share" 2>/dev/null || true; } |
+while read -r f; do
   sed -i -e "s#/opt/python/cp311-cp311/lib/python3.11/site-packages/numpy/_core/include#${np_include}#g" \
          -e "s#/opt/python/cp311-cp311/include/python3.11#${py_include}#g" "$f"
 done
@@ -47,4 +49,6 @@ export ROS_DISTRO=jazzy
 SETUP
   cp "$abs_venv/local_setup.$shell" "$abs_venv/setup.$shell"
 done
+# the stamp is make's target: mark the venv up to date even when nothing needed installing
+touch "$stamp"
 echo "[setup] venv ready: $abs_venv"

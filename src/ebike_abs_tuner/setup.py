@@ -19,8 +19,8 @@ config_files = [
 missing = [f for f in config_files if not Path(f).is_file()]
 if missing:
     raise FileNotFoundError(
-        f'{package_name}: config files listed in setup.py do not exist: {", ".join(missing)} '
-        f'(looked in {Path("config").resolve()}, which must be the repository\'s config/)'
+        f'{package_name}: config files listed in setup.py do not exist: {" ".join(missing)} '
+        f'(config/ resolves to {Path("config").resolve()}: the repository root config/)'
     )
 
 setup(
@@ -42,7 +42,6 @@ setup(
     license='Apache-2.0',
     extras_require={'test': ['pytest']},
     entry_points={
-        'console_scripts': [
-        ],
+        'console_scripts': [],
     },
 )

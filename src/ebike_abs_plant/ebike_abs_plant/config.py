@@ -26,8 +26,13 @@ class ConfigError(ValueError):
     """A configuration file or value is missing or invalid."""
 
 
-def bounded(minimum: float | None = None, maximum: float | None = None, *, strict_min=False):
-    """Dataclass field metadata for a numeric range check (``strict_min``: value > minimum)."""
+def bounded(
+    minimum: float | None = None, maximum: float | None = None, *, strict_min: bool = False
+) -> Any:
+    """Dataclass field with a numeric range, checked by :func:`check_ranges`.
+
+    ``strict_min``: the value must be greater than ``minimum`` rather than at least ``minimum``.
+    """
     return dataclasses.field(
         metadata={'minimum': minimum, 'maximum': maximum, 'strict_min': strict_min}
     )
@@ -97,8 +102,20 @@ def from_mapping(cls: type[T], mapping: Mapping[str, Any], source: str) -> T:
             if field.default is not dataclasses.MISSING:
                 continue
             raise ConfigError(f'{source}: missing key {name!r}')
-        values[name] = _convert(hints[name], mapping[name], f'{source}.{name}', field.metadata)
-    return cls(**values)
+        values[name] = _convert(hints[name], mapping[name], f'{source}.{name}')
+    try:
+        instance = cls(**values)
+    except ConfigError as error:
+        raise ConfigError(f'{source}: {error}') from None
+    check_ranges(instance, f'{source}.')
+    return instance
+
+
+def check_ranges(instance: Any, prefix: str = '') -> None:
+    """Check every field declared with :func:`bounded` against its range."""
+    for field in dataclasses.fields(instance):
+        if 'minimum' in field.metadata:
+            _check_range(getattr(instance, field.name), prefix + field.name, field.metadata)
 
 
 def _resolved_types(cls: type) -> dict[str, Any]:
@@ -107,7 +124,7 @@ def _resolved_types(cls: type) -> dict[str, Any]:
     return typing.get_type_hints(cls)
 
 
-def _convert(kind: Any, value: Any, where: str, metadata: Mapping[str, Any]) -> Any:
+def _convert(kind: Any, value: Any, where: str) -> Any:
     if dataclasses.is_dataclass(kind):
         return from_mapping(kind, value, where)
     if kind is bool:
@@ -122,7 +139,6 @@ def _convert(kind: Any, value: Any, where: str, metadata: Mapping[str, Any]) -> 
         number = kind(value)
         if not math.isfinite(number):
             raise ConfigError(f'{where}: expected a finite number, got {value!r}')
-        _check_range(number, where, metadata)
         return number
     if kind is str:
         if not isinstance(value, str):
@@ -132,6 +148,8 @@ def _convert(kind: Any, value: Any, where: str, metadata: Mapping[str, Any]) -> 
 
 
 def _check_range(number: float, where: str, metadata: Mapping[str, Any]) -> None:
+    if not isinstance(number, (int, float)) or not math.isfinite(number):
+        raise ConfigError(f'{where}: expected a finite number, got {number!r}')
     minimum, maximum = metadata.get('minimum'), metadata.get('maximum')
     if minimum is not None:
         if metadata.get('strict_min') and not number > minimum:

@@ -1,0 +1,117 @@
+"""Braking scenarios: what one episode simulates (``config/simulation.yaml``).
+
+A scenario fixes the surface, the road, the rider's lever input and when the episode ends. The
+lever pressure is a ramp from 0 to ``lever_pressure_bar`` over ``lever_rise_time_s`` (a step when
+0, as in the thesis) applied at t = 0.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+from ebike_abs_plant.config import (
+    ConfigError,
+    bounded,
+    check_ranges,
+    config_path,
+    from_mapping,
+    load_yaml,
+)
+from ebike_abs_plant.jit import njit
+from ebike_abs_plant.road import FLAT, ROAD_CLASSES
+from ebike_abs_plant.tyre import SURFACES
+
+PACKAGE = 'ebike_abs_plant'
+KMH_PER_MPS = 3.6
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """One braking episode's conditions."""
+
+    surface: str
+    road_class: str
+    seed: int = bounded(0)
+    initial_speed_kmh: float = bounded(0.0, 120.0, strict_min=True)
+    lever_pressure_bar: float = bounded(0.0, 300.0)
+    lever_rise_time_s: float = bounded(0.0, 10.0)
+    stop_speed_kmh: float = bounded(0.0, 120.0)
+    max_duration_s: float = bounded(0.0, 600.0, strict_min=True)
+
+    def __post_init__(self) -> None:
+        check_ranges(self)
+        if self.surface not in SURFACES:
+            raise ConfigError(f'unknown surface {self.surface!r}; known: {list(SURFACES)}')
+        if self.road_class not in (FLAT, *ROAD_CLASSES):
+            raise ConfigError(
+                f'unknown road class {self.road_class!r}; known: {[FLAT, *ROAD_CLASSES]}'
+            )
+        if self.stop_speed_kmh >= self.initial_speed_kmh:
+            raise ConfigError(
+                f'stop_speed_kmh {self.stop_speed_kmh} must be below initial_speed_kmh '
+                f'{self.initial_speed_kmh}'
+            )
+
+    @property
+    def initial_speed_mps(self) -> float:
+        """Initial speed in m/s."""
+        return self.initial_speed_kmh / KMH_PER_MPS
+
+    @property
+    def stop_speed_mps(self) -> float:
+        """Stop speed in m/s."""
+        return self.stop_speed_kmh / KMH_PER_MPS
+
+    def with_changes(self, **changes) -> Scenario:
+        """A copy with some fields changed (validated again)."""
+        return replace(self, **changes)
+
+
+@dataclass(frozen=True)
+class SimulationSettings:
+    """Integration settings and scenario defaults of ``config/simulation.yaml``."""
+
+    control_period_s: float
+    default_scenario: Scenario
+    substeps_per_period: dict[str, int]
+
+    def substeps(self, surface: str) -> int:
+        """Plant integration steps per control period on ``surface``."""
+        try:
+            return self.substeps_per_period[surface]
+        except KeyError:
+            raise ConfigError(
+                f'no substeps_per_period for surface {surface!r} in simulation config'
+            ) from None
+
+
+def load_simulation_settings(path: str | Path | None = None) -> SimulationSettings:
+    """Load :class:`SimulationSettings` (default: the installed ``config/simulation.yaml``)."""
+    path = Path(path) if path is not None else config_path(PACKAGE, 'simulation.yaml')
+    data = load_yaml(path)
+    substeps = data.pop('substeps_per_period', None)
+    period = data.pop('control_period_s', None)
+    if period is None:
+        raise ConfigError(f'{path}: missing key control_period_s')
+    if not isinstance(substeps, dict) or set(substeps) != set(SURFACES):
+        raise ConfigError(f'{path}: substeps_per_period must give surfaces {list(SURFACES)}')
+    for surface, count in substeps.items():
+        if isinstance(count, bool) or not isinstance(count, int) or not 1 <= count <= 1000:
+            raise ConfigError(
+                f'{path}: substeps_per_period.{surface} = {count!r} must be a whole number 1-1000'
+            )
+    if isinstance(period, bool) or not isinstance(period, (int, float)) or not 1e-5 <= period <= 0.1:
+        raise ConfigError(f'{path}: control_period_s = {period!r} must be 1e-5 to 0.1 s')
+    scenario = from_mapping(Scenario, data, str(path))
+    return SimulationSettings(float(period), scenario, dict(substeps))
+
+
+@njit
+def lever_pressure_at(time_s: float, target_bar: float, rise_time_s: float) -> float:
+    """Lever pressure [bar] at ``time_s``: a ramp to ``target_bar`` over ``rise_time_s``."""
+    if time_s < 0.0:
+        return 0.0
+    if rise_time_s <= 0.0 or time_s >= rise_time_s:
+        return target_bar
+    return target_bar * time_s / rise_time_s

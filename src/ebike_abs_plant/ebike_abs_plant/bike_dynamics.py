@@ -26,7 +26,10 @@ Sign convention (the thesis mixes signs; this is the one used throughout the pro
   25 km/h) but infinite for a locked wheel, which would freeze the tyre force at lock-up. The
   relaxation length is a distance travelled by the contact patch over the road, so v_x is used.
 
-Integration, one fixed step ``h`` (a divisor of the control period):
+The model is written once, as :func:`state_derivative` (``dxi/dt = f(xi, u)``, the form a
+general ODE solver such as ``scipy.integrate.solve_ivp`` takes). The fixed-step integrator below
+uses that same right-hand side. Integration, one fixed step ``h`` (a divisor of the control
+period):
 
 * relaxed slip: exact exponential update toward the new kinematic slip, stable for any h;
 * wheel speed: linearly implicit Euler on the stiff terms (brake-torque smoothing, axle damping and
@@ -109,85 +112,139 @@ def kinematic_slip(wheel_speed_radps: float, speed_mps: float, radius_m: float) 
 
 
 @njit
-def _normal_load(i, state, road_profiles, road_spacing_m, params):
-    road = height_at(state[i, S_POSITION], road_profiles[i], road_spacing_m)
-    deflection_force = params[P_TYRE_STIFFNESS] * (road - state[i, S_UNSPRUNG_Z])
+def _normal_load(state_row, road_profile, road_spacing_m, params):
+    """F_z (eq. 2.7, 2.14-2.15) and the road height under the tyre."""
+    road = height_at(state_row[S_POSITION], road_profile, road_spacing_m)
+    deflection_force = params[P_TYRE_STIFFNESS] * (road - state_row[S_UNSPRUNG_Z])
     return max(0.0, params[P_STATIC_LOAD] + deflection_force), road
 
 
 @njit
-def _substep(i, state, lever_bar, hold_open, release_open, tyres, road_profiles, spacing, p, h):
-    """Advance episode ``i`` by one integration step ``h`` (see the module docstring)."""
-    speed = state[i, S_SPEED]
-    omega = state[i, S_WHEEL_SPEED]
-    relaxed = state[i, S_RELAXED_SLIP]
-    fz, road = _normal_load(i, state, road_profiles, spacing, p)
-    tyre = tyres[i]
+def state_derivative(
+    state_row, lever_bar, hold_open, release_open, tyre, road_profile, road_spacing_m, params,
+    derivative,
+):
+    """Right-hand side ``dxi/dt = f(xi, u)`` of eq. 2.1-2.11 for one episode.
+
+    Parameters
+    ----------
+    state_row : (STATE_COUNT,) state of one episode
+    lever_bar, hold_open, release_open : inputs u (P_master and the valve states)
+    tyre : (4,) Magic Formula coefficients; road_profile : (M,) heights every road_spacing_m
+    params : (BIKE_PARAM_COUNT,)
+    derivative : (STATE_COUNT,) filled with d(state)/dt
+
+    Returns
+    -------
+    (F_x, F_z, load transfer, road height, stiffness) where ``stiffness`` >= 0 is
+    -d(omega_dot)/d(omega) of the stiff wheel terms (brake-torque smoothing, axle damping and the
+    tyre-force slope; the tyre term enters the integrator weighted by the relaxation).
+    """
+    speed = state_row[S_SPEED]
+    omega = state_row[S_WHEEL_SPEED]
+    relaxed = state_row[S_RELAXED_SLIP]
+    pressure = state_row[S_PRESSURE]
+    fz, road = _normal_load(state_row, road_profile, road_spacing_m, params)
     fx = fz * friction_coefficient(relaxed, tyre)
-    torque = p[P_TORQUE_PER_BAR] * state[i, S_PRESSURE]
-    accel = fx / p[P_MASS]
-    load_transfer = p[P_COG_HEIGHT] * p[P_MASS] * (-accel) / p[P_WHEELBASE]
-    radius = p[P_RADIUS]
+    torque = params[P_TORQUE_PER_BAR] * pressure
+    accel = fx / params[P_MASS] if speed > 0.0 else 0.0
+    load_transfer = params[P_COG_HEIGHT] * params[P_MASS] * (-accel) / params[P_WHEELBASE]
+    radius = params[P_RADIUS]
+    inertia = params[P_INERTIA]
 
-    # wheel (eq. 2.4), linearly implicit in omega for its stiff terms
-    smoothing = math.tanh(-omega / p[P_SMOOTHING])
-    omega_dot = (
-        -p[P_AXLE_DAMPING] * omega - (fx * radius + p[P_ROLLING_TORQUE]) + torque * smoothing
-    ) / p[P_INERTIA]
+    smoothing = math.tanh(-omega / params[P_SMOOTHING])
+    derivative[S_POSITION] = speed
+    derivative[S_SPEED] = accel
+    derivative[S_WHEEL_SPEED] = (
+        -params[P_AXLE_DAMPING] * omega - (fx * radius + params[P_ROLLING_TORQUE])
+        + torque * smoothing
+    ) / inertia
+    suspension = params[P_SPRING] * (
+        state_row[S_SPRUNG_Z] - state_row[S_UNSPRUNG_Z]
+    ) + params[P_DAMPING] * (state_row[S_SPRUNG_V] - state_row[S_UNSPRUNG_V])
+    tyre_spring = params[P_TYRE_STIFFNESS] * (state_row[S_UNSPRUNG_Z] - road)
+    derivative[S_SPRUNG_Z] = state_row[S_SPRUNG_V]
+    derivative[S_UNSPRUNG_Z] = state_row[S_UNSPRUNG_V]
+    derivative[S_SPRUNG_V] = (-suspension - load_transfer) / params[P_SPRUNG_MASS]
+    derivative[S_UNSPRUNG_V] = (suspension - tyre_spring) / params[P_UNSPRUNG_MASS]
     slip_speed = max(speed, SPEED_FLOOR_MPS)
-    relax_fraction = 1.0 - math.exp(-h * slip_speed / p[P_RELAXATION])
-    tyre_slope = max(friction_slope(relaxed, tyre), 0.0) * fz
+    target = kinematic_slip(omega, speed, radius)
+    derivative[S_RELAXED_SLIP] = (target - relaxed) * speed / params[P_RELAXATION]
+    rate = params[P_PRESSURE_RATE]
+    if release_open:
+        derivative[S_PRESSURE] = -rate if pressure > 0.0 else 0.0
+    elif hold_open and pressure < lever_bar:
+        derivative[S_PRESSURE] = rate
+    else:
+        derivative[S_PRESSURE] = 0.0
+    derivative[S_WHEEL_ANGLE] = omega
+
+    tyre_slope = max(friction_slope(relaxed, tyre), 0.0) * fz * radius * radius / slip_speed
     stiffness = (
-        p[P_AXLE_DAMPING]
-        + torque * (1.0 - smoothing * smoothing) / p[P_SMOOTHING]
-        + tyre_slope * radius * radius / slip_speed * relax_fraction
-    ) / p[P_INERTIA]
-    new_omega = omega + h * omega_dot / (1.0 + h * stiffness)
+        params[P_AXLE_DAMPING]
+        + torque * (1.0 - smoothing * smoothing) / params[P_SMOOTHING]
+        + tyre_slope
+    ) / inertia
+    return fx, fz, load_transfer, road, stiffness
 
-    # longitudinal motion (eq. 2.3); at rest the tyre cannot push the bike backwards
-    new_speed = max(speed + h * accel, 0.0)
-    state[i, S_POSITION] += 0.5 * h * (speed + new_speed)
-    state[i, S_WHEEL_ANGLE] += 0.5 * h * (omega + new_omega)
 
-    # quarter-car vertical dynamics (eq. 2.5-2.6), symplectic Euler
-    suspension = p[P_SPRING] * (state[i, S_SPRUNG_Z] - state[i, S_UNSPRUNG_Z]) + p[P_DAMPING] * (
-        state[i, S_SPRUNG_V] - state[i, S_UNSPRUNG_V]
+@njit
+def _substep(state_row, lever_bar, hold_open, release_open, tyre, road_profile, spacing, p, h,
+             derivative):
+    """Advance one episode by one integration step ``h`` (see the module docstring)."""
+    speed = state_row[S_SPEED]
+    omega = state_row[S_WHEEL_SPEED]
+    relaxed = state_row[S_RELAXED_SLIP]
+    _, _, _, _, stiffness = state_derivative(
+        state_row, lever_bar, hold_open, release_open, tyre, road_profile, spacing, p, derivative
     )
-    tyre_spring = p[P_TYRE_STIFFNESS] * (state[i, S_UNSPRUNG_Z] - road)
-    state[i, S_SPRUNG_V] += h * (-suspension - load_transfer) / p[P_SPRUNG_MASS]
-    state[i, S_UNSPRUNG_V] += h * (suspension - tyre_spring) / p[P_UNSPRUNG_MASS]
-    state[i, S_SPRUNG_Z] += h * state[i, S_SPRUNG_V]
-    state[i, S_UNSPRUNG_Z] += h * state[i, S_UNSPRUNG_V]
-
-    # relaxed slip (eq. 2.10-2.11), exact exponential toward the new kinematic slip
-    target = kinematic_slip(new_omega, new_speed, radius)
+    # wheel: linearly implicit Euler; the tyre part of the stiffness acts through the relaxed
+    # slip, of which a fraction 1 - exp(-h v / L_rel) follows omega within the step
+    relax_fraction = 1.0 - math.exp(-h * max(speed, SPEED_FLOOR_MPS) / p[P_RELAXATION])
+    brake_stiffness = (
+        p[P_AXLE_DAMPING]
+        + p[P_TORQUE_PER_BAR] * state_row[S_PRESSURE]
+        * (1.0 - math.tanh(-omega / p[P_SMOOTHING]) ** 2) / p[P_SMOOTHING]
+    ) / p[P_INERTIA]
+    effective = brake_stiffness + (stiffness - brake_stiffness) * relax_fraction
+    new_omega = omega + h * derivative[S_WHEEL_SPEED] / (1.0 + h * effective)
+    # longitudinal motion; at rest the tyre cannot push the bike backwards
+    new_speed = max(speed + h * derivative[S_SPEED], 0.0)
+    state_row[S_POSITION] += 0.5 * h * (speed + new_speed)
+    state_row[S_WHEEL_ANGLE] += 0.5 * h * (omega + new_omega)
+    # suspension: symplectic Euler
+    state_row[S_SPRUNG_V] += h * derivative[S_SPRUNG_V]
+    state_row[S_UNSPRUNG_V] += h * derivative[S_UNSPRUNG_V]
+    state_row[S_SPRUNG_Z] += h * state_row[S_SPRUNG_V]
+    state_row[S_UNSPRUNG_Z] += h * state_row[S_UNSPRUNG_V]
+    # relaxed slip: exact exponential toward the new kinematic slip
+    target = kinematic_slip(new_omega, new_speed, p[P_RADIUS])
     decay = math.exp(-h * new_speed / p[P_RELAXATION])
-    state[i, S_RELAXED_SLIP] = target + (relaxed - target) * decay
-
-    state[i, S_SPEED] = new_speed
-    state[i, S_WHEEL_SPEED] = new_omega
-    state[i, S_PRESSURE] = caliper_pressure_step(
-        state[i, S_PRESSURE], lever_bar, hold_open, release_open, p[P_PRESSURE_RATE], h
+    state_row[S_RELAXED_SLIP] = target + (relaxed - target) * decay
+    state_row[S_SPEED] = new_speed
+    state_row[S_WHEEL_SPEED] = new_omega
+    state_row[S_PRESSURE] = caliper_pressure_step(
+        state_row[S_PRESSURE], lever_bar, hold_open, release_open, p[P_PRESSURE_RATE], h
     )
 
 
 @njit
 def update_outputs(i, state, outputs, tyres, road_profiles, road_spacing_m, params):
     """Derived signals of episode ``i`` (columns ``O_*``) from its current state."""
-    fz, road = _normal_load(i, state, road_profiles, road_spacing_m, params)
-    fx = fz * friction_coefficient(state[i, S_RELAXED_SLIP], tyres[i])
-    accel = fx / params[P_MASS]
+    derivative = np.empty(STATE_COUNT)
+    row = state[i]
+    fx, fz, load_transfer, road, _ = state_derivative(
+        row, 0.0, False, False, tyres[i], road_profiles[i], road_spacing_m, params, derivative
+    )
     outputs[i, O_KINEMATIC_SLIP] = kinematic_slip(
-        state[i, S_WHEEL_SPEED], state[i, S_SPEED], params[P_RADIUS]
+        row[S_WHEEL_SPEED], row[S_SPEED], params[P_RADIUS]
     )
     outputs[i, O_FX] = fx
     outputs[i, O_FZ] = fz
-    outputs[i, O_LOAD_TRANSFER] = params[P_COG_HEIGHT] * params[P_MASS] * (-accel) / params[
-        P_WHEELBASE
-    ]
-    outputs[i, O_TORQUE] = params[P_TORQUE_PER_BAR] * state[i, S_PRESSURE]
+    outputs[i, O_LOAD_TRANSFER] = load_transfer
+    outputs[i, O_TORQUE] = params[P_TORQUE_PER_BAR] * row[S_PRESSURE]
     outputs[i, O_ROAD_HEIGHT] = road
-    outputs[i, O_ACCELERATION] = accel if state[i, S_SPEED] > 0.0 else 0.0
+    outputs[i, O_ACCELERATION] = derivative[S_SPEED]
 
 
 @njit
@@ -200,14 +257,16 @@ def advance_episode(
     The inputs (lever pressure, valve states) are held over the period, as the lock-step graph
     and the batch runner both do. A bike at rest stays at rest.
     """
-    if state[i, S_SPEED] > 0.0:
+    row = state[i]
+    if row[S_SPEED] > 0.0:
         h = period_s / substeps
+        derivative = np.empty(STATE_COUNT)
         for _ in range(substeps):
             _substep(
-                i, state, lever_bar, hold_open, release_open, tyres, road_profiles, spacing,
-                params, h,
+                row, lever_bar, hold_open, release_open, tyres[i], road_profiles[i], spacing,
+                params, h, derivative,
             )
-            if state[i, S_SPEED] <= 0.0:
+            if row[S_SPEED] <= 0.0:
                 break
     update_outputs(i, state, outputs, tyres, road_profiles, spacing, params)
 

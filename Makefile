@@ -10,7 +10,8 @@ export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
 export PYTHONDONTWRITEBYTECODE := 1
 
 SOURCE_VENV := source $(VENV)/local_setup.bash
-SOURCE_WS := source $(CURDIR)/install/setup.bash
+# colcon's setup scripts read unset variables: source them without -u
+SOURCE_WS := set +u && source $(CURDIR)/install/setup.bash && set -u
 PACKAGE_FILES := $(shell find src config -type f -not -path '*/__pycache__/*' 2>/dev/null)
 # the main job, where `ros2 run ebike_abs_tuner braking_test` finds it
 BRAKING_TEST := $(CURDIR)/install/ebike_abs_tuner/lib/ebike_abs_tuner/braking_test

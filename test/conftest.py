@@ -1,0 +1,69 @@
+"""Shared pytest set-up of the ebike-abs tests (launch-free, real rclpy).
+
+DDS stays on this machine: ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST is forced here, at import, before
+any test or plugin initialises rclpy. Each test run also gets a ROS domain of its own (unless
+ROS_DOMAIN_ID is set already), so tests do not hear a demo or another run on the same host.
+
+Fixtures for other test modules:
+
+- ``ros_context``: a private, initialised ``rclpy.Context``, shut down after the test.
+- ``ros_executor``: a SingleThreadedExecutor bound to ``ros_context``.
+- ``make_node``: ``make_node('name', **node_kwargs)`` creates a Node in ``ros_context``, adds it to
+  ``ros_executor`` and destroys it after the test.
+- ``repo_root``: the repository root (a ``pathlib.Path``).
+
+Helpers such as ``spin_until(executor, predicate, timeout_s)`` live in ``ros_helpers.py``.
+"""
+
+import os
+
+os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+os.environ.setdefault('ROS_DOMAIN_ID', str(1 + os.getpid() % 100))
+
+from pathlib import Path  # noqa: E402
+
+import pytest  # noqa: E402
+from rclpy.executors import SingleThreadedExecutor  # noqa: E402
+from rclpy.node import Node  # noqa: E402
+
+from ros_helpers import private_context  # noqa: E402
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope='session')
+def repo_root() -> Path:
+    return REPO_ROOT
+
+
+@pytest.fixture
+def ros_context():
+    with private_context() as context:
+        yield context
+
+
+@pytest.fixture
+def ros_executor(ros_context):
+    executor = SingleThreadedExecutor(context=ros_context)
+    try:
+        yield executor
+    finally:
+        executor.shutdown(timeout_sec=1.0)
+
+
+@pytest.fixture
+def make_node(ros_context, ros_executor):
+    nodes = []
+
+    def factory(name: str, **kwargs) -> Node:
+        node = Node(name, context=ros_context, **kwargs)
+        nodes.append(node)
+        ros_executor.add_node(node)
+        return node
+
+    try:
+        yield factory
+    finally:
+        for node in reversed(nodes):
+            ros_executor.remove_node(node)
+            node.destroy_node()

@@ -1,0 +1,435 @@
+"""rosbag2 writing and reading for ebike-abs, through the pure-Python ``rosbags`` library.
+
+The writer registers the project's interfaces (``ebike_abs_msgs`` msg/*.msg and the goal, result
+and feedback messages of action/*.action) next to the ROS 2 Jazzy standard types (rosgraph_msgs,
+std_msgs, diagnostic_msgs, ...) and stores every topic's message definition and RIHS01 type hash in
+the bag, so any rosbag2 reader (ros2 bag, Foxglove, PlotJuggler, rosbags) decodes it without this
+project. It takes CDR bytes as they are (rclpy raw subscriptions deliver exactly those).
+
+The reader returns, per topic, numpy arrays of every numeric field (nested fields joined with
+dots, e.g. ``header.stamp.sec``) and the bag's receive timestamps. Every failure to open or decode a
+bag is raised as :class:`BagError` with a message that names the path.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+from collections.abc import Collection, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from types import TracebackType
+from typing import Self
+
+import numpy as np
+from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
+from rosbags.highlevel import AnyReader
+from rosbags.interfaces import (
+    Qos,
+    QosDurability,
+    QosHistory,
+    QosLiveliness,
+    QosReliability,
+    QosTime,
+)
+from rosbags.rosbag2 import StoragePlugin, Writer, WriterError
+from rosbags.typesys import Stores, TypesysError, get_types_from_msg, get_typestore
+from rosbags.typesys.store import Typestore
+
+INTERFACE_PACKAGE = 'ebike_abs_msgs'
+STORAGES = {'mcap': StoragePlugin.MCAP, 'sqlite3': StoragePlugin.SQLITE3}
+ROSBAG2_VERSION = 9  # rosbag2 format of ROS 2 Jazzy
+ACTION_PARTS = ('Goal', 'Result', 'Feedback')  # rosidl's RunEpisode_Goal, _Result, _Feedback
+_UNSET = QosTime(0, 0)  # RMW default duration (infinite)
+
+
+class BagError(Exception):
+    """A bag cannot be written, opened or decoded; the message names the path."""
+
+
+def interface_directory() -> Path:
+    """Share directory of the installed ``ebike_abs_msgs`` (holds msg/ and action/).
+
+    Returns
+    -------
+    Path
+        ``<prefix>/share/ebike_abs_msgs`` from the ament index.
+
+    Raises
+    ------
+    BagError
+        If the package is not installed (the workspace is not sourced).
+    """
+    try:
+        return Path(get_package_share_directory(INTERFACE_PACKAGE))
+    except PackageNotFoundError:
+        raise BagError(
+            f'{INTERFACE_PACKAGE} is not installed: source install/setup.bash or pass the '
+            f'interface directory (e.g. src/{INTERFACE_PACKAGE})'
+        ) from None
+
+
+def project_types(interface_dir: Path) -> dict[str, object]:
+    """Parse the project's interface files into rosbags type definitions.
+
+    Parameters
+    ----------
+    interface_dir : Path
+        Directory with ``msg/*.msg`` and ``action/*.action`` (the installed share directory or
+        ``src/ebike_abs_msgs``).
+
+    Returns
+    -------
+    dict[str, object]
+        rosbags ``Typesdict``: ``ebike_abs_msgs/msg/<Name>`` for each message and
+        ``ebike_abs_msgs/action/<Name>_{Goal,Result,Feedback}`` for each action.
+
+    Raises
+    ------
+    BagError
+        If the directory holds no .msg file or a file does not parse.
+    """
+    messages = sorted((interface_dir / 'msg').glob('*.msg'))
+    if not messages:
+        raise BagError(f'{interface_dir}: no msg/*.msg interface files found')
+    types: dict[str, object] = {}
+    try:
+        for path in messages:
+            types.update(
+                get_types_from_msg(path.read_text(), f'{INTERFACE_PACKAGE}/msg/{path.stem}')
+            )
+        for path in sorted((interface_dir / 'action').glob('*.action')):
+            parts = re.split(r'^---[ \t]*$', path.read_text(), flags=re.MULTILINE)
+            if len(parts) != len(ACTION_PARTS):
+                raise BagError(f'{path}: expected goal, result and feedback separated by ---')
+            for part, suffix in zip(parts, ACTION_PARTS, strict=True):
+                name = f'{INTERFACE_PACKAGE}/action/{path.stem}_{suffix}'
+                types.update(get_types_from_msg(part, name))
+    except TypesysError as err:
+        raise BagError(f'{interface_dir}: cannot parse interface files: {err}') from None
+    return types
+
+
+def make_typestore(interface_dir: Path | None = None) -> Typestore:
+    """Typestore of ROS 2 Jazzy plus the project's interfaces.
+
+    Parameters
+    ----------
+    interface_dir : Path, optional
+        Where the interface files are; default: the installed ``ebike_abs_msgs``.
+
+    Returns
+    -------
+    Typestore
+        Standard Jazzy types (rosgraph_msgs/Clock, std_msgs, diagnostic_msgs, ...) and
+        ``ebike_abs_msgs``.
+    """
+    typestore = get_typestore(Stores.ROS2_JAZZY)
+    typestore.register(project_types(interface_dir or interface_directory()))
+    return typestore
+
+
+def offered_qos(*, reliable: bool, transient_local: bool, depth: int) -> Qos:
+    """QoS profile to store as a topic's offered QoS (what ``ros2 bag play`` republishes with).
+
+    Parameters
+    ----------
+    reliable : bool
+        Reliable (True) or best effort (False).
+    transient_local : bool
+        Transient local (latched, True) or volatile (False).
+    depth : int
+        Keep-last history depth.
+
+    Returns
+    -------
+    Qos
+        rosbags QoS record with RMW default (infinite) durations.
+    """
+    return Qos(
+        history=QosHistory.KEEP_LAST,
+        depth=depth,
+        reliability=QosReliability.RELIABLE if reliable else QosReliability.BEST_EFFORT,
+        durability=QosDurability.TRANSIENT_LOCAL if transient_local else QosDurability.VOLATILE,
+        deadline=_UNSET,
+        lifespan=_UNSET,
+        liveliness=QosLiveliness.AUTOMATIC,
+        liveliness_lease_duration=_UNSET,
+        avoid_ros_namespace_conventions=False,
+    )
+
+
+class BagWriter:
+    """Write a new rosbag2 (version 9) with self-describing connections.
+
+    Parameters
+    ----------
+    path : str or Path
+        Bag directory to create; it must not exist yet (its parents are created).
+    storage : str
+        'mcap' (default) or 'sqlite3'.
+    typestore : Typestore, optional
+        Types to describe connections with; default :func:`make_typestore`.
+
+    Raises
+    ------
+    BagError
+        If the storage is unknown or the bag cannot be created.
+    """
+
+    def __init__(
+        self, path: str | Path, *, storage: str = 'mcap', typestore: Typestore | None = None
+    ) -> None:
+        if storage not in STORAGES:
+            raise BagError(f'{path}: storage {storage!r} is not one of {sorted(STORAGES)}')
+        self.path = Path(path)
+        self.storage = storage
+        self.typestore = typestore if typestore is not None else make_typestore()
+        self._connections: dict[str, object] = {}
+        self._counts: dict[str, int] = {}
+        try:
+            self._writer: Writer | None = Writer(
+                self.path, version=ROSBAG2_VERSION, storage_plugin=STORAGES[storage]
+            )
+            self._writer.open()
+        except (WriterError, OSError) as err:
+            raise BagError(f'{self.path}: cannot create bag: {err}') from None
+
+    @property
+    def is_open(self) -> bool:
+        """Whether messages can still be written."""
+        return self._writer is not None
+
+    @property
+    def message_counts(self) -> dict[str, int]:
+        """Messages written so far, per topic."""
+        return dict(self._counts)
+
+    def add_topic(self, topic: str, msgtype: str, *, qos: Qos | None = None) -> None:
+        """Declare a topic (a rosbag2 connection) with its type definition and hash.
+
+        Parameters
+        ----------
+        topic : str
+            Topic name, e.g. ``/plant/state``.
+        msgtype : str
+            ROS 2 type name, e.g. ``ebike_abs_msgs/msg/PlantState``.
+        qos : Qos, optional
+            Offered QoS to store (see :func:`offered_qos`).
+
+        Raises
+        ------
+        BagError
+            If the bag is closed, the topic exists already or the type is unknown.
+        """
+        writer = self._open_writer()
+        if topic in self._connections:
+            raise BagError(f'{self.path}: topic {topic} was added already')
+        if msgtype not in self.typestore.fielddefs:
+            raise BagError(f'{self.path}: unknown message type {msgtype!r} for topic {topic}')
+        try:
+            connection = writer.add_connection(
+                topic,
+                msgtype,
+                typestore=self.typestore,
+                offered_qos_profiles=[qos] if qos is not None else [],
+            )
+        except (WriterError, TypesysError) as err:
+            raise BagError(f'{self.path}: cannot add topic {topic}: {err}') from None
+        self._connections[topic] = connection
+        self._counts[topic] = 0
+
+    def write_raw(self, topic: str, data: bytes | memoryview, timestamp_ns: int) -> None:
+        """Append one CDR-serialised message.
+
+        Parameters
+        ----------
+        topic : str
+            A topic declared with :meth:`add_topic`.
+        data : bytes or memoryview
+            CDR bytes (e.g. from an rclpy ``raw=True`` subscription or ``serialize_message``).
+        timestamp_ns : int
+            Receive time to store, ns (ROS time; simulated time under use_sim_time).
+
+        Raises
+        ------
+        BagError
+            If the bag is closed or the topic is undeclared.
+        """
+        writer = self._open_writer()
+        connection = self._connections.get(topic)
+        if connection is None:
+            raise BagError(f'{self.path}: topic {topic} was not added')
+        writer.write(connection, int(timestamp_ns), data)
+        self._counts[topic] += 1
+
+    def write(self, topic: str, message: object, timestamp_ns: int) -> None:
+        """Serialise a rosbags message object and append it.
+
+        Parameters
+        ----------
+        topic : str
+            A topic declared with :meth:`add_topic`.
+        message : object
+            Instance of ``self.typestore.types[msgtype]``.
+        timestamp_ns : int
+            Receive time to store, ns.
+        """
+        connection = self._connections.get(topic)
+        if connection is None:
+            raise BagError(f'{self.path}: topic {topic} was not added')
+        data = self.typestore.serialize_cdr(message, connection.msgtype)
+        self.write_raw(topic, data, timestamp_ns)
+
+    def close(self) -> None:
+        """Finish the storage file and write metadata.yaml; calling it again does nothing."""
+        writer, self._writer = self._writer, None
+        if writer is None:
+            return
+        try:
+            writer.close()
+        except (WriterError, OSError) as err:
+            raise BagError(f'{self.path}: cannot close bag: {err}') from None
+
+    def __enter__(self) -> Self:
+        """Use as a context manager; the bag is closed on exit."""
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        traceback: TracebackType | None,
+    ) -> None:
+        """Close the bag (also after an exception: everything written so far is kept)."""
+        self.close()
+
+    def _open_writer(self) -> Writer:
+        if self._writer is None:
+            raise BagError(f'{self.path}: bag is closed')
+        return self._writer
+
+
+@dataclass(frozen=True)
+class TopicSeries:
+    """Numeric fields of all messages of one topic, in bag order.
+
+    Attributes
+    ----------
+    topic : str
+        Topic name.
+    msgtype : str
+        ROS 2 type name.
+    log_time_ns : np.ndarray
+        Shape (M,), int64: receive timestamps stored in the bag.
+    fields : dict[str, np.ndarray]
+        Shape (M,) each: every bool, integer and float field, nested names joined with dots
+        (``header.stamp.sec``); strings and arrays are not included.
+    """
+
+    topic: str
+    msgtype: str
+    log_time_ns: np.ndarray
+    fields: dict[str, np.ndarray]
+
+    def __len__(self) -> int:
+        """Return the number of messages M."""
+        return int(self.log_time_ns.size)
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        """Field ``name``, shape (M,); KeyError names the available fields."""
+        try:
+            return self.fields[name]
+        except KeyError:
+            raise KeyError(
+                f'{self.topic} ({self.msgtype}) has no numeric field {name!r}; '
+                f'fields: {sorted(self.fields)}'
+            ) from None
+
+    @property
+    def header_stamp_s(self) -> np.ndarray:
+        """Shape (M,): ``header.stamp`` in s (KeyError if the type has no header)."""
+        return self['header.stamp.sec'] + 1e-9 * self['header.stamp.nanosec']
+
+
+def read_bag(path: str | Path, topics: Collection[str] | None = None) -> dict[str, TopicSeries]:
+    """Read a rosbag2 (any storage) into numeric arrays per topic.
+
+    Parameters
+    ----------
+    path : str or Path
+        Bag directory (or a storage file inside it).
+    topics : Collection[str], optional
+        Topics to read; default all. Requested topics absent from the bag are left out of the
+        result (the caller decides whether that is an error).
+
+    Returns
+    -------
+    dict[str, TopicSeries]
+        One entry per topic with at least one connection in the bag.
+
+    Raises
+    ------
+    BagError
+        If the path is missing, is not a rosbag2, or the bag is corrupt or truncated.
+    """
+    bag = Path(path)
+    if not bag.exists():
+        raise BagError(f'{bag}: no such bag (path does not exist)')
+    if bag.is_file() and (bag.parent / 'metadata.yaml').is_file():
+        bag = bag.parent
+    if not (bag / 'metadata.yaml').is_file():
+        raise BagError(f'{bag}: not a rosbag2 directory (no metadata.yaml)')
+    try:
+        with AnyReader([bag]) as reader:
+            connections = [
+                c for c in reader.connections if topics is None or c.topic in set(topics)
+            ]
+            msgtypes: dict[str, str] = {}
+            for connection in connections:
+                known = msgtypes.setdefault(connection.topic, connection.msgtype)
+                if known != connection.msgtype:
+                    raise BagError(
+                        f'{bag}: topic {connection.topic} has two types, {known} and '
+                        f'{connection.msgtype}'
+                    )
+            rows: dict[str, list[dict[str, bool | int | float]]] = {t: [] for t in msgtypes}
+            stamps: dict[str, list[int]] = {t: [] for t in msgtypes}
+            for connection, timestamp, data in reader.messages(connections=connections):
+                message = reader.deserialize(data, connection.msgtype)
+                rows[connection.topic].append(dict(_numeric_fields(message, '')))
+                stamps[connection.topic].append(timestamp)
+    except BagError:
+        raise
+    except Exception as err:
+        # A damaged file makes the storage plugins and the CDR decoder fail in any way (bad
+        # magic, malformed database, overflowing lengths, MemoryError, struct and type errors);
+        # every such failure means the same to the caller: this bag cannot be read.
+        raise BagError(f'{bag}: corrupt or unreadable bag: {type(err).__name__}: {err}') from None
+    return {
+        topic: TopicSeries(
+            topic=topic,
+            msgtype=msgtypes[topic],
+            log_time_ns=np.array(stamps[topic], dtype=np.int64),
+            fields=_columns(rows[topic]),
+        )
+        for topic in msgtypes
+    }
+
+
+def _numeric_fields(message: object, prefix: str) -> Iterator[tuple[str, bool | int | float]]:
+    """Yield (dotted name, value) for every scalar numeric field of a rosbags message."""
+    for field in dataclasses.fields(message):
+        value = getattr(message, field.name)
+        name = prefix + field.name
+        if isinstance(value, (bool, int, float, np.bool_, np.integer, np.floating)):
+            yield name, value
+        elif dataclasses.is_dataclass(value):
+            yield from _numeric_fields(value, name + '.')
+
+
+def _columns(rows: list[dict[str, bool | int | float]]) -> dict[str, np.ndarray]:
+    """Turn per-message field dicts into one array per field, shape (M,)."""
+    if not rows:
+        return {}
+    return {name: np.array([row[name] for row in rows]) for name in rows[0]}

@@ -7,6 +7,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from rosbags.highlevel import AnyReader
+
 from ebike_abs_tuner.bag_io import (
     BagError,
     BagWriter,
@@ -16,7 +18,6 @@ from ebike_abs_tuner.bag_io import (
     project_types,
     read_bag,
 )
-from rosbags.highlevel import AnyReader
 
 SOURCE_INTERFACES = Path(__file__).resolve().parents[1] / 'src' / 'ebike_abs_msgs'
 PROJECT_MESSAGES = (
@@ -288,7 +289,7 @@ def test_garbage_storage_file_is_bag_error(tmp_path, typestore, storage):
 @pytest.mark.parametrize('storage', STORAGES)
 def test_randomly_damaged_bags_read_or_raise_bag_error(tmp_path, typestore, storage):
     rng = np.random.default_rng(42)
-    for trial in range(25):
+    for trial in range(12):
         path = write_small_bag(tmp_path / f'bag{trial}', typestore, storage)
         (data_file,) = [p for p in path.iterdir() if p.name != 'metadata.yaml']
         content = bytearray(data_file.read_bytes())

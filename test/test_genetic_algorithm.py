@@ -6,6 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+
 from ebike_abs_tuner.genetic_algorithm import GaSettings, GenerationResult, GeneticAlgorithm
 
 LOWER = np.array([-5.12, -5.12])

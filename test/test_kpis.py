@@ -4,6 +4,7 @@ import json
 
 import numpy as np
 import pytest
+
 from ebike_abs_tuner.kpis import (
     APPLY,
     HOLD,

@@ -15,7 +15,8 @@ SOURCE_WS := set +u && source $(CURDIR)/install/setup.bash && set -u
 PACKAGE_FILES := $(shell find src config -type f -not -path '*/__pycache__/*' 2>/dev/null)
 # the main job, where `ros2 run ebike_abs_tuner braking_test` finds it
 BRAKING_TEST := $(CURDIR)/install/ebike_abs_tuner/lib/ebike_abs_tuner/braking_test
-LINT_PATHS := src test bench
+# (git keeps no empty directory: a fresh clone may have no bench/ yet)
+LINT_PATHS := $(wildcard src test bench)
 
 DEMO_ARGS ?=
 PYTEST_ARGS ?=

@@ -7,6 +7,7 @@ packages' setup.py files declare (read the way colcon reads them: distutils' run
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -171,3 +172,47 @@ def test_missing_config_file_fails_the_build(tmp_path, package):
     )
     assert done.returncode != 0, 'setup.py accepted a missing config file'
     assert 'config files listed in setup.py do not exist' in done.stderr
+
+
+@pytest.mark.parametrize('symlink', [False, True], ids=['copy', 'symlink'])
+def test_install_elsewhere_puts_config_and_scripts_in_place(tmp_path, setup_data, symlink):
+    """A build into other build/install bases, with and without --symlink-install, installs the
+    config files and executables, and writes nothing outside its build, install and log bases."""
+    colcon = shutil.which('colcon')
+    assert colcon, 'colcon not on PATH: is install/setup.bash sourced?'
+    done = subprocess.run(
+        [
+            colcon,
+            '--log-base',
+            str(tmp_path / 'log'),
+            'build',
+            '--base-paths',
+            *(str(REPO_ROOT / 'src' / package) for package in PYTHON_PACKAGES),
+            '--build-base',
+            str(tmp_path / 'build'),
+            '--install-base',
+            str(tmp_path / 'install'),
+            '--event-handlers',
+            'console_direct-',
+            *(['--symlink-install'] if symlink else []),
+        ],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=False,
+    )
+    assert done.returncode == 0, f'colcon build failed:\n{done.stdout}\n{done.stderr}'
+    for package, data in setup_data.items():
+        prefix = tmp_path / 'install' / package
+        assert (prefix / 'lib' / package).is_dir()
+        for name in console_scripts(data['entry_points']):
+            assert os.access(prefix / 'lib' / package / name, os.X_OK), f'{package} {name}'
+        config_files = dict(data['data_files'])[f'share/{package}/config']
+        for listed in config_files:
+            installed = prefix / 'share' / package / 'config' / Path(listed).name
+            assert installed.is_file(), f'{installed} not installed'
+            assert installed.is_symlink() == symlink
+            assert installed.read_bytes() == (REPO_ROOT / listed).read_bytes()
+    # '../../config' data_files made --symlink-install create <build base>/../config/*
+    assert sorted(p.name for p in tmp_path.iterdir()) == ['build', 'install', 'log']

@@ -121,7 +121,14 @@ def _normal_load(state_row, road_profile, road_spacing_m, params):
 
 @njit
 def state_derivative(
-    state_row, lever_bar, hold_open, release_open, tyre, road_profile, road_spacing_m, params,
+    state_row,
+    lever_bar,
+    hold_open,
+    release_open,
+    tyre,
+    road_profile,
+    road_spacing_m,
+    params,
     derivative,
 ):
     """Right-hand side ``dxi/dt = f(xi, u)`` of eq. 2.1-2.11 for one episode.
@@ -156,12 +163,13 @@ def state_derivative(
     derivative[S_POSITION] = speed
     derivative[S_SPEED] = accel
     derivative[S_WHEEL_SPEED] = (
-        -params[P_AXLE_DAMPING] * omega - (fx * radius + params[P_ROLLING_TORQUE])
+        -params[P_AXLE_DAMPING] * omega
+        - (fx * radius + params[P_ROLLING_TORQUE])
         + torque * smoothing
     ) / inertia
-    suspension = params[P_SPRING] * (
-        state_row[S_SPRUNG_Z] - state_row[S_UNSPRUNG_Z]
-    ) + params[P_DAMPING] * (state_row[S_SPRUNG_V] - state_row[S_UNSPRUNG_V])
+    suspension = params[P_SPRING] * (state_row[S_SPRUNG_Z] - state_row[S_UNSPRUNG_Z]) + params[
+        P_DAMPING
+    ] * (state_row[S_SPRUNG_V] - state_row[S_UNSPRUNG_V])
     tyre_spring = params[P_TYRE_STIFFNESS] * (state_row[S_UNSPRUNG_Z] - road)
     derivative[S_SPRUNG_Z] = state_row[S_SPRUNG_V]
     derivative[S_UNSPRUNG_Z] = state_row[S_UNSPRUNG_V]
@@ -189,8 +197,9 @@ def state_derivative(
 
 
 @njit
-def _substep(state_row, lever_bar, hold_open, release_open, tyre, road_profile, spacing, p, h,
-             derivative):
+def _substep(
+    state_row, lever_bar, hold_open, release_open, tyre, road_profile, spacing, p, h, derivative
+):
     """Advance one episode by one integration step ``h`` (see the module docstring)."""
     speed = state_row[S_SPEED]
     omega = state_row[S_WHEEL_SPEED]
@@ -203,8 +212,10 @@ def _substep(state_row, lever_bar, hold_open, release_open, tyre, road_profile, 
     relax_fraction = 1.0 - math.exp(-h * max(speed, SPEED_FLOOR_MPS) / p[P_RELAXATION])
     brake_stiffness = (
         p[P_AXLE_DAMPING]
-        + p[P_TORQUE_PER_BAR] * state_row[S_PRESSURE]
-        * (1.0 - math.tanh(-omega / p[P_SMOOTHING]) ** 2) / p[P_SMOOTHING]
+        + p[P_TORQUE_PER_BAR]
+        * state_row[S_PRESSURE]
+        * (1.0 - math.tanh(-omega / p[P_SMOOTHING]) ** 2)
+        / p[P_SMOOTHING]
     ) / p[P_INERTIA]
     effective = brake_stiffness + (stiffness - brake_stiffness) * relax_fraction
     new_omega = omega + h * derivative[S_WHEEL_SPEED] / (1.0 + h * effective)
@@ -249,8 +260,18 @@ def update_outputs(i, state, outputs, tyres, road_profiles, road_spacing_m, para
 
 @njit
 def advance_episode(
-    i, state, outputs, lever_bar, hold_open, release_open, tyres, road_profiles, spacing, params,
-    period_s, substeps,
+    i,
+    state,
+    outputs,
+    lever_bar,
+    hold_open,
+    release_open,
+    tyres,
+    road_profiles,
+    spacing,
+    params,
+    period_s,
+    substeps,
 ):
     """Advance episode ``i`` over one control period of ``substeps`` equal steps.
 
@@ -263,8 +284,16 @@ def advance_episode(
         derivative = np.empty(STATE_COUNT)
         for _ in range(substeps):
             _substep(
-                row, lever_bar, hold_open, release_open, tyres[i], road_profiles[i], spacing,
-                params, h, derivative,
+                row,
+                lever_bar,
+                hold_open,
+                release_open,
+                tyres[i],
+                road_profiles[i],
+                spacing,
+                params,
+                h,
+                derivative,
             )
             if row[S_SPEED] <= 0.0:
                 break
@@ -273,8 +302,18 @@ def advance_episode(
 
 @njit
 def advance(
-    state, outputs, active, lever_bar, hold_open, release_open, tyres, road_profiles, spacing,
-    params, period_s, substeps,
+    state,
+    outputs,
+    active,
+    lever_bar,
+    hold_open,
+    release_open,
+    tyres,
+    road_profiles,
+    spacing,
+    params,
+    period_s,
+    substeps,
 ):
     """Advance every active episode over one control period.
 
@@ -292,6 +331,16 @@ def advance(
     for i in range(state.shape[0]):
         if active[i]:
             advance_episode(
-                i, state, outputs, lever_bar[i], hold_open[i], release_open[i], tyres,
-                road_profiles, spacing, params, period_s, substeps,
+                i,
+                state,
+                outputs,
+                lever_bar[i],
+                hold_open[i],
+                release_open[i],
+                tyres,
+                road_profiles,
+                spacing,
+                params,
+                period_s,
+                substeps,
             )

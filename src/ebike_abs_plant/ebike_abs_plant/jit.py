@@ -17,3 +17,13 @@ def njit(function):
     if JIT_DISABLED:
         return function
     return numba.njit(cache=True, nogil=True)(function)
+
+
+def njit_parallel(function):
+    """Like :func:`njit`, with ``numba.prange`` loops spread over the machine's cores."""
+    if JIT_DISABLED:
+        return function
+    return numba.njit(cache=True, nogil=True, parallel=True)(function)
+
+
+prange = range if JIT_DISABLED else numba.prange

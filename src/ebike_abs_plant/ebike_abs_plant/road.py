@@ -82,7 +82,8 @@ def generate_profile(
     )
     amplitudes = np.zeros(frequencies.size)
     amplitudes[in_band] = np.sqrt(
-        2.0 * displacement_psd(frequencies[in_band], reference_psd[road_class], settings)
+        2.0
+        * displacement_psd(frequencies[in_band], reference_psd[road_class], settings)
         * frequency_step
     )
     phases = np.random.default_rng(seed).uniform(0.0, 2.0 * np.pi, frequencies.size)

@@ -101,7 +101,11 @@ def load_simulation_settings(path: str | Path | None = None) -> SimulationSettin
             raise ConfigError(
                 f'{path}: substeps_per_period.{surface} = {count!r} must be a whole number 1-1000'
             )
-    if isinstance(period, bool) or not isinstance(period, (int, float)) or not 1e-5 <= period <= 0.1:
+    if (
+        isinstance(period, bool)
+        or not isinstance(period, (int, float))
+        or not 1e-5 <= period <= 0.1
+    ):
         raise ConfigError(f'{path}: control_period_s = {period!r} must be 1e-5 to 0.1 s')
     scenario = from_mapping(Scenario, data, str(path))
     return SimulationSettings(float(period), scenario, dict(substeps))

@@ -105,8 +105,18 @@ def initial_valve_state(count: int) -> np.ndarray:
 
 
 @njit
-def _update_valve(row, open_col, pending_col, start_col, switched_col, wanted, time_s, params,
-                  open_delay_s, close_delay_s):
+def _update_valve(
+    row,
+    open_col,
+    pending_col,
+    start_col,
+    switched_col,
+    wanted,
+    time_s,
+    params,
+    open_delay_s,
+    close_delay_s,
+):
     """Move one valve toward ``wanted`` (1.0 open / 0.0 closed) under the timing limits."""
     if row[pending_col] < 0.0 and wanted != row[open_col]:
         if time_s - row[start_col] + _TIME_EPS_S >= params[VP_MIN_INTERVAL_S]:
@@ -132,10 +142,28 @@ def update_valves(i, state, command, time_s, params):
     row = state[i]
     hold_wanted = 1.0 if command == COMMAND_APPLY else 0.0
     release_wanted = 1.0 if command == COMMAND_RELEASE else 0.0
-    _update_valve(row, V_HOLD_OPEN, V_HOLD_PENDING, V_HOLD_SWITCH_START_S, V_HOLD_SWITCHED_S,
-                  hold_wanted, time_s, params, params[VP_HOLD_OPEN_DELAY_S],
-                  params[VP_HOLD_CLOSE_DELAY_S])
-    _update_valve(row, V_RELEASE_OPEN, V_RELEASE_PENDING, V_RELEASE_SWITCH_START_S,
-                  V_RELEASE_SWITCHED_S, release_wanted, time_s, params,
-                  params[VP_RELEASE_OPEN_DELAY_S], params[VP_RELEASE_CLOSE_DELAY_S])
+    _update_valve(
+        row,
+        V_HOLD_OPEN,
+        V_HOLD_PENDING,
+        V_HOLD_SWITCH_START_S,
+        V_HOLD_SWITCHED_S,
+        hold_wanted,
+        time_s,
+        params,
+        params[VP_HOLD_OPEN_DELAY_S],
+        params[VP_HOLD_CLOSE_DELAY_S],
+    )
+    _update_valve(
+        row,
+        V_RELEASE_OPEN,
+        V_RELEASE_PENDING,
+        V_RELEASE_SWITCH_START_S,
+        V_RELEASE_SWITCHED_S,
+        release_wanted,
+        time_s,
+        params,
+        params[VP_RELEASE_OPEN_DELAY_S],
+        params[VP_RELEASE_CLOSE_DELAY_S],
+    )
     return row[V_HOLD_OPEN] > 0.5, row[V_RELEASE_OPEN] > 0.5

@@ -1,0 +1,509 @@
+"""Batch runner: N braking episodes at once, in-process, on the very cores the nodes run.
+
+Per control period ``k`` (time ``t_k = k T``) every episode does, in this order, exactly what the
+node graph does in lock-step:
+
+1. the wheel-speed sensor samples plant state k (:func:`wheel_speed_sensor.sample_sensor`);
+2. the controller turns the sample into a valve command (:func:`controller.controller_step`);
+3. the valve actuator updates the valve states at t_k (:func:`valve_timing.update_valves`);
+4. the plant advances from t_k to t_k+1 with those valve states and the lever pressure at t_k
+   (:func:`bike_dynamics.advance_episode`).
+
+The whole loop is one numba kernel whose outer loop over episodes runs on all cores
+(``prange``); each episode runs to its end independently. Episodes end at the stop speed (the
+crossing is interpolated linearly between two periods), at the end of an optional fixed window
+(thesis table 3.3: distance covered in 0.85 s), at the maximum duration, or earlier when the
+caller asks to cut hopeless ones short (locked for too long, or already beyond a distance no
+winner can have); a cut episode's distance is extrapolated at its mean deceleration so far.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+
+from ebike_abs_controller.controller import (
+    ControllerParams,
+    controller_step,
+    initial_controller_state,
+)
+from ebike_abs_plant import bike_dynamics as bd
+from ebike_abs_plant.jit import njit, njit_parallel, prange
+from ebike_abs_plant.parameters import BikeParams, load_bike_params
+from ebike_abs_plant.road import RoadSettings, generate_profile, load_road_config
+from ebike_abs_plant.scenario import (
+    Scenario,
+    SimulationSettings,
+    lever_pressure_at,
+    load_simulation_settings,
+)
+from ebike_abs_plant.tyre import TyreCoefficients, load_tyre_table, tyre_for_surface
+from ebike_abs_plant.valve_timing import (
+    COMMAND_RELEASE,
+    ValveParams,
+    initial_valve_state,
+    load_valve_params,
+    update_valves,
+)
+from ebike_abs_plant.wheel_speed_sensor import (
+    SensorParams,
+    initial_sensor_state,
+    load_sensor_params,
+    sample_sensor,
+)
+
+LOCK_SLIP = -0.9  # relaxed slip below which the wheel counts as locked
+LOCK_MIN_DURATION_S = 0.05  # locked for longer than this: the episode "locked"
+NEAR_LOCK_SLIP = -0.5
+
+# KPI columns of the kernel's output
+K_DISTANCE_M = 0
+K_STOP_TIME_S = 1
+K_STOPPED = 2
+K_LOCKED = 3
+K_MIN_SLIP = 4
+K_RELEASE_CYCLES = 5
+K_PEAK_FX_N = 6
+K_MEAN_DECEL_MPS2 = 7
+K_NEAR_LOCK_TIME_S = 8
+K_CUT_SHORT = 9
+K_END_TIME_S = 10
+K_END_SPEED_MPS = 11
+KPI_COUNT = 12
+
+# trace channels (record=True)
+TRACE_CHANNELS = (
+    'time_s',
+    'position_m',
+    'speed_mps',
+    'wheel_speed_radps',
+    'measured_wheel_speed_radps',
+    'relaxed_slip',
+    'kinematic_slip',
+    'caliper_pressure_bar',
+    'lever_pressure_bar',
+    'longitudinal_force_n',
+    'normal_force_n',
+    'command',
+    'hold_valve_open',
+    'release_valve_open',
+)
+TRACE_COUNT = len(TRACE_CHANNELS)
+
+
+@dataclass(frozen=True)
+class PlantModel:
+    """Everything on the plant side of an episode, loaded once from ``config/``."""
+
+    bike: BikeParams
+    tyres: dict[str, TyreCoefficients]
+    valves: ValveParams
+    sensor: SensorParams
+    simulation: SimulationSettings
+    road_settings: RoadSettings
+    road_psd_m3: dict[str, float]
+
+    @classmethod
+    def load(cls, sensor: SensorParams | None = None) -> PlantModel:
+        """The model of the installed configuration files (sensor optionally replaced)."""
+        road_settings, road_psd = load_road_config()
+        return cls(
+            bike=load_bike_params(),
+            tyres=load_tyre_table(),
+            valves=load_valve_params(),
+            sensor=sensor if sensor is not None else load_sensor_params(),
+            simulation=load_simulation_settings(),
+            road_settings=road_settings,
+            road_psd_m3=road_psd,
+        )
+
+    def road_profile(self, scenario: Scenario) -> np.ndarray:
+        """Road heights (M,) of ``scenario`` (its class and seed)."""
+        return generate_profile(
+            scenario.road_class, scenario.seed, self.road_settings, self.road_psd_m3
+        )
+
+
+@dataclass(frozen=True)
+class BatchResult:
+    """KPIs of N episodes (arrays of shape (N,)) and, if recorded, their traces."""
+
+    kpis: np.ndarray  # (N, KPI_COUNT)
+    traces: np.ndarray | None  # (N, T, TRACE_COUNT), rows past an episode's end are NaN
+    scenarios: tuple[Scenario, ...]
+
+    @property
+    def braking_distance_m(self) -> np.ndarray:
+        """Distance to the stop speed (or covered in the window / max duration), (N,)."""
+        return self.kpis[:, K_DISTANCE_M]
+
+    @property
+    def locked(self) -> np.ndarray:
+        """True where the wheel locked for more than LOCK_MIN_DURATION_S, (N,)."""
+        return self.kpis[:, K_LOCKED] > 0.5
+
+    @property
+    def stopped(self) -> np.ndarray:
+        """True where the stop speed was reached, (N,)."""
+        return self.kpis[:, K_STOPPED] > 0.5
+
+    def episode(self, i: int) -> dict[str, float | int | bool | None]:
+        """KPIs of episode ``i`` as a JSON-ready dict with units in the keys.
+
+        ``stop_time_s`` is None when the stop speed was not reached.
+        """
+        row = self.kpis[i]
+        return {
+            'braking_distance_m': float(row[K_DISTANCE_M]),
+            'stop_time_s': float(row[K_STOP_TIME_S]) if row[K_STOPPED] > 0.5 else None,
+            'stopped': bool(row[K_STOPPED] > 0.5),
+            'locked': bool(row[K_LOCKED] > 0.5),
+            'min_slip': float(row[K_MIN_SLIP]),
+            'release_cycles': int(row[K_RELEASE_CYCLES]),
+            'peak_fx_n': float(row[K_PEAK_FX_N]),
+            'mean_decel_mps2': float(row[K_MEAN_DECEL_MPS2]),
+            'near_lock_time_s': float(row[K_NEAR_LOCK_TIME_S]),
+            'cut_short': bool(row[K_CUT_SHORT] > 0.5),
+            'end_time_s': float(row[K_END_TIME_S]),
+            'end_speed_mps': float(row[K_END_SPEED_MPS]),
+        }
+
+    def trace(self, i: int) -> dict[str, np.ndarray]:
+        """Trace of episode ``i``: channel name to array (T_i,), up to the episode's end."""
+        if self.traces is None:
+            raise ValueError('the batch was run without record=True')
+        rows = self.traces[i]
+        rows = rows[~np.isnan(rows[:, 0])]
+        return {name: rows[:, c] for c, name in enumerate(TRACE_CHANNELS)}
+
+
+class BatchRunner:
+    """Runs many episodes at once (see the module docstring)."""
+
+    def __init__(self, model: PlantModel | None = None, threads: int | None = None) -> None:
+        self.model = model if model is not None else PlantModel.load()
+        if threads is not None:
+            numba.set_num_threads(max(1, min(threads, numba.config.NUMBA_NUM_THREADS)))
+        self._profiles: dict[tuple[str, int], np.ndarray] = {}
+
+    def _profile(self, scenario: Scenario) -> np.ndarray:
+        key = (scenario.road_class, scenario.seed)
+        if key not in self._profiles:
+            self._profiles[key] = self.model.road_profile(scenario)
+        return self._profiles[key]
+
+    def run(
+        self,
+        scenarios: Sequence[Scenario],
+        controllers: Sequence[ControllerParams],
+        *,
+        window_s: float = 0.0,
+        lock_abort_s: float = math.inf,
+        distance_cap_m: float = math.inf,
+        record: bool = False,
+        substeps_scale: int = 1,
+    ) -> BatchResult:
+        """Run one episode per (scenario, controller) pair.
+
+        Parameters
+        ----------
+        scenarios : N scenarios (or 1, shared by every controller)
+        controllers : N controller settings (or 1, shared by every scenario)
+        window_s : > 0: end each episode after this long (thesis table 3.3 uses 0.85 s)
+        lock_abort_s : cut an episode short once its wheel has been locked this long
+        distance_cap_m : cut an episode short once it has travelled this far
+        record : keep per-period traces (memory: N x steps x TRACE_COUNT floats)
+        substeps_scale : multiply every surface's integration substeps (convergence checks)
+        """
+        scenarios, controllers = _pair(scenarios, controllers)
+        count = len(scenarios)
+        model = self.model
+        period = model.simulation.control_period_s
+        if window_s < 0.0 or not math.isfinite(window_s):
+            raise ValueError(f'window_s must be a finite number >= 0, got {window_s!r}')
+        if substeps_scale < 1:
+            raise ValueError(f'substeps_scale must be >= 1, got {substeps_scale!r}')
+        radius = model.bike.vehicle.wheel_radius_m
+        state = bd.initial_state(np.array([s.initial_speed_mps for s in scenarios]), radius)
+        outputs = np.zeros((count, bd.OUTPUT_COUNT))
+        tyres = np.stack([tyre_for_surface(s.surface, model.tyres).as_array() for s in scenarios])
+        roads = np.stack([self._profile(s) for s in scenarios])
+        substeps = np.array(
+            [model.simulation.substeps(s.surface) * substeps_scale for s in scenarios],
+            dtype=np.int64,
+        )
+        sensor_params = np.stack([model.sensor.as_array(seed=s.seed) for s in scenarios])
+        controller_params = np.stack([c.as_array() for c in controllers])
+        max_steps = np.array(
+            [
+                int(math.ceil(min(s.max_duration_s, window_s or math.inf) / period - 1e-9))
+                for s in scenarios
+            ],
+            dtype=np.int64,
+        )
+        scenario_values = np.array(
+            [
+                [s.lever_pressure_bar, s.lever_rise_time_s, s.stop_speed_mps, window_s]
+                for s in scenarios
+            ]
+        )
+        steps = int(max_steps.max()) if record else 0
+        traces = np.full((count, steps, TRACE_COUNT), np.nan) if record else np.zeros((0, 0, 0))
+        kpis = np.zeros((count, KPI_COUNT))
+        for i in range(count):
+            bd.update_outputs(
+                i,
+                state,
+                outputs,
+                tyres,
+                roads,
+                model.road_settings.spacing_m,
+                model.bike.as_array(),
+            )
+        _run_batch(
+            state,
+            outputs,
+            initial_sensor_state(count),
+            initial_controller_state(count),
+            initial_valve_state(count),
+            tyres,
+            roads,
+            model.road_settings.spacing_m,
+            model.bike.as_array(),
+            sensor_params,
+            controller_params,
+            model.valves.as_array(),
+            scenario_values,
+            max_steps,
+            substeps,
+            period,
+            lock_abort_s,
+            distance_cap_m,
+            kpis,
+            traces,
+            record,
+        )
+        return BatchResult(kpis, traces if record else None, tuple(scenarios))
+
+
+def _pair(scenarios, controllers):
+    scenarios, controllers = list(scenarios), list(controllers)
+    if not scenarios or not controllers:
+        raise ValueError('need at least one scenario and one controller')
+    if len(scenarios) == 1:
+        scenarios = scenarios * len(controllers)
+    if len(controllers) == 1:
+        controllers = controllers * len(scenarios)
+    if len(scenarios) != len(controllers):
+        raise ValueError(
+            f'{len(scenarios)} scenarios and {len(controllers)} controllers do not pair up'
+        )
+    return scenarios, controllers
+
+
+@njit_parallel
+def _run_batch(
+    state,
+    outputs,
+    sensor_state,
+    controller_state,
+    valve_state,
+    tyres,
+    roads,
+    spacing,
+    bike_params,
+    sensor_params,
+    controller_params,
+    valve_params,
+    scenario_values,
+    max_steps,
+    substeps,
+    period,
+    lock_abort_s,
+    distance_cap_m,
+    kpis,
+    traces,
+    record,
+):
+    for i in prange(state.shape[0]):
+        _run_episode(
+            i,
+            state,
+            outputs,
+            sensor_state,
+            controller_state,
+            valve_state,
+            tyres,
+            roads,
+            spacing,
+            bike_params,
+            sensor_params,
+            controller_params,
+            valve_params,
+            scenario_values,
+            max_steps,
+            substeps,
+            period,
+            lock_abort_s,
+            distance_cap_m,
+            kpis,
+            traces,
+            record,
+        )
+
+
+@njit
+def _run_episode(
+    i,
+    state,
+    outputs,
+    sensor_state,
+    controller_state,
+    valve_state,
+    tyres,
+    roads,
+    spacing,
+    bike_params,
+    sensor_params,
+    controller_params,
+    valve_params,
+    scenario_values,
+    max_steps,
+    substeps,
+    period,
+    lock_abort_s,
+    distance_cap_m,
+    kpis,
+    traces,
+    record,
+):
+    lever_target = scenario_values[i, 0]
+    lever_rise = scenario_values[i, 1]
+    stop_speed = scenario_values[i, 2]
+    initial_speed = state[i, bd.S_SPEED]
+    row = state[i]
+    min_slip = row[bd.S_RELAXED_SLIP]
+    peak_fx = 0.0
+    releases = 0
+    previous_command = -1
+    locked_for = 0.0
+    locked = False
+    near_lock_time = 0.0
+    distance = 0.0
+    end_time = 0.0
+    stopped = False
+    cut = False
+    for k in range(max_steps[i]):
+        time_s = k * period
+        measured, valid = sample_sensor(
+            i,
+            sensor_state,
+            row[bd.S_WHEEL_SPEED],
+            row[bd.S_WHEEL_ANGLE],
+            time_s,
+            sensor_params[i],
+        )
+        command = controller_step(
+            i,
+            controller_state,
+            time_s,
+            measured,
+            valid,
+            row[bd.S_RELAXED_SLIP],
+            controller_params[i],
+        )
+        hold_open, release_open = update_valves(i, valve_state, command, time_s, valve_params)
+        lever = lever_pressure_at(time_s, lever_target, lever_rise)
+        if command == COMMAND_RELEASE and previous_command != COMMAND_RELEASE:
+            releases += 1
+        previous_command = command
+        if record:
+            _record(
+                traces,
+                i,
+                k,
+                time_s,
+                row,
+                outputs[i],
+                measured,
+                lever,
+                command,
+                hold_open,
+                release_open,
+            )
+        previous_position = row[bd.S_POSITION]
+        previous_speed = row[bd.S_SPEED]
+        bd.advance_episode(
+            i,
+            state,
+            outputs,
+            lever,
+            hold_open,
+            release_open,
+            tyres,
+            roads,
+            spacing,
+            bike_params,
+            period,
+            substeps[i],
+        )
+        end_time = (k + 1) * period
+        slip = row[bd.S_RELAXED_SLIP]
+        min_slip = min(min_slip, slip)
+        peak_fx = max(peak_fx, abs(outputs[i, bd.O_FX]))
+        if slip < NEAR_LOCK_SLIP:
+            near_lock_time += period
+        locked_for = locked_for + period if slip < LOCK_SLIP else 0.0
+        if locked_for > LOCK_MIN_DURATION_S:
+            locked = True
+        speed = row[bd.S_SPEED]
+        if speed <= stop_speed:
+            fraction = (previous_speed - stop_speed) / max(previous_speed - speed, 1e-12)
+            distance = previous_position + fraction * (row[bd.S_POSITION] - previous_position)
+            end_time = time_s + fraction * period
+            stopped = True
+            break
+        distance = row[bd.S_POSITION]
+        if locked_for >= lock_abort_s or distance >= distance_cap_m:
+            mean_decel = max((initial_speed - speed) / end_time, 0.1)
+            distance += max(speed * speed - stop_speed * stop_speed, 0.0) / (2.0 * mean_decel)
+            cut = True
+            break
+    kpis[i, K_DISTANCE_M] = distance
+    kpis[i, K_STOP_TIME_S] = end_time if stopped else np.nan
+    kpis[i, K_STOPPED] = 1.0 if stopped else 0.0
+    kpis[i, K_LOCKED] = 1.0 if locked else 0.0
+    kpis[i, K_MIN_SLIP] = min_slip
+    kpis[i, K_RELEASE_CYCLES] = releases
+    kpis[i, K_PEAK_FX_N] = peak_fx
+    end_speed = stop_speed if stopped else row[bd.S_SPEED]
+    kpis[i, K_MEAN_DECEL_MPS2] = (initial_speed - end_speed) / end_time if end_time > 0 else 0.0
+    kpis[i, K_NEAR_LOCK_TIME_S] = near_lock_time
+    kpis[i, K_CUT_SHORT] = 1.0 if cut else 0.0
+    kpis[i, K_END_TIME_S] = end_time
+    kpis[i, K_END_SPEED_MPS] = end_speed
+
+
+@njit
+def _record(
+    traces, i, k, time_s, row, output_row, measured, lever, command, hold_open, release_open
+):
+    trace = traces[i, k]
+    trace[0] = time_s
+    trace[1] = row[bd.S_POSITION]
+    trace[2] = row[bd.S_SPEED]
+    trace[3] = row[bd.S_WHEEL_SPEED]
+    trace[4] = measured
+    trace[5] = row[bd.S_RELAXED_SLIP]
+    trace[6] = output_row[bd.O_KINEMATIC_SLIP]
+    trace[7] = row[bd.S_PRESSURE]
+    trace[8] = lever
+    trace[9] = output_row[bd.O_FX]
+    trace[10] = output_row[bd.O_FZ]
+    trace[11] = command
+    trace[12] = 1.0 if hold_open else 0.0
+    trace[13] = 1.0 if release_open else 0.0

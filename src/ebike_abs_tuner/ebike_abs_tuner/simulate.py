@@ -1,0 +1,123 @@
+"""``simulate``: one braking episode on the batch runner, for scripts and CI (no ROS graph).
+
+Examples::
+
+    simulate --surface wet --abs on --json
+    simulate --surface ice --abs on --controller oracle --road flat
+    simulate --surface wet --k1 16.38 --k2 0.001 --window-s 0.85
+
+``--k2`` is the thesis's k2, the R2 fixed delay after a release [s]. With ABS on and no gains
+given, the surface's entry of the gain table (``config/cbm_gains.yaml``) is used.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from ebike_abs_controller.controller import load_controller_settings
+from ebike_abs_plant.config import ConfigError
+from ebike_abs_plant.road import FLAT, ROAD_CLASSES
+from ebike_abs_plant.tyre import SURFACES
+from ebike_abs_tuner.batch_runner import BatchRunner
+
+CONTROLLERS = ('cbm', 'bangbang', 'oracle')
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Command-line interface of ``simulate``."""
+    parser = argparse.ArgumentParser(
+        prog='simulate', description='Simulate one e-bike emergency stop (batch runner).'
+    )
+    parser.add_argument('--surface', choices=SURFACES, default=None, help='default: wet')
+    parser.add_argument('--abs', choices=('on', 'off'), default='on')
+    parser.add_argument('--controller', choices=CONTROLLERS, default='cbm', help='with --abs on')
+    parser.add_argument('--road', choices=(FLAT, *ROAD_CLASSES), default=None, help='ISO 8608')
+    parser.add_argument('--seed', type=int, default=None, help='road and sensor-noise seed')
+    parser.add_argument('--k1', type=float, default=None, help='P1 threshold k1 [m/s^2]')
+    parser.add_argument('--k2', type=float, default=None, help='R2 delay, the thesis k2 [s]')
+    parser.add_argument('--k3', type=float, default=None, help='R3 threshold k3 [m/s^2]')
+    parser.add_argument('--initial-speed-kmh', type=float, default=None)
+    parser.add_argument('--lever-pressure-bar', type=float, default=None)
+    parser.add_argument('--stop-speed-kmh', type=float, default=None, help='default 8')
+    parser.add_argument(
+        '--window-s',
+        type=float,
+        default=0.0,
+        help='distance covered within this time (thesis table 3.3: 0.85), or to the stop speed',
+    )
+    parser.add_argument('--json', action='store_true', help='print the KPIs as one JSON object')
+    return parser
+
+
+def run(args: argparse.Namespace) -> dict[str, object]:
+    """Run the episode ``args`` describes; returns the KPIs and the scenario."""
+    runner = BatchRunner()
+    changes = {
+        'surface': args.surface,
+        'road_class': args.road,
+        'seed': args.seed,
+        'initial_speed_kmh': args.initial_speed_kmh,
+        'lever_pressure_bar': args.lever_pressure_bar,
+        'stop_speed_kmh': args.stop_speed_kmh,
+    }
+    scenario = runner.model.simulation.default_scenario.with_changes(
+        **{key: value for key, value in changes.items() if value is not None}
+    )
+    gains = {'k1_mps2': args.k1, 'release_delay_s': args.k2, 'k3_mps2': args.k3}
+    if args.k1 is not None and args.k3 is None:
+        gains['k3_mps2'] = args.k1  # k1 = k3 as in the thesis unless both are given
+    settings = load_controller_settings(
+        surface=scenario.surface,
+        **{key: value for key, value in gains.items() if value is not None},
+    )
+    kind = args.controller if args.abs == 'on' else 'none'
+    controller = settings.controller_params(kind)
+    if args.window_s < 0.0:
+        raise ConfigError(f'--window-s must be >= 0, got {args.window_s}')
+    episode = runner.run([scenario], [controller], window_s=args.window_s).episode(0)
+    return {
+        **episode,
+        'scenario': {
+            'surface': scenario.surface,
+            'road_class': scenario.road_class,
+            'seed': scenario.seed,
+            'initial_speed_kmh': scenario.initial_speed_kmh,
+            'lever_pressure_bar': scenario.lever_pressure_bar,
+            'stop_speed_kmh': scenario.stop_speed_kmh,
+            'window_s': args.window_s,
+            'abs': args.abs,
+            'controller': kind,
+            'k1_mps2': controller.cbm.k1_mps2,
+            'release_delay_s': controller.cbm.release_delay_s,
+            'k3_mps2': controller.cbm.k3_mps2,
+        },
+    }
+
+
+def format_table(result: dict[str, object]) -> str:
+    """Readable two-column table of ``result``."""
+    lines = []
+    for key, value in {**result['scenario'], **result}.items():
+        if key == 'scenario':
+            continue
+        shown = f'{value:.4g}' if isinstance(value, float) else str(value)
+        lines.append(f'{key:<22} {shown}')
+    return '\n'.join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point; exit code 2 with one clear line on bad input."""
+    args = build_parser().parse_args(argv)
+    try:
+        result = run(args)
+    except (ConfigError, ValueError) as error:
+        print(f'simulate: error: {error}', file=sys.stderr)
+        return 2
+    print(json.dumps(result, indent=2) if args.json else format_table(result))
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

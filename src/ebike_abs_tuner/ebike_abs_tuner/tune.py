@@ -1,0 +1,225 @@
+"""``tune``: find the CBM gains per surface with the genetic algorithm, on the batch runner.
+
+Example::
+
+    tune --surfaces wet,snow,ice --seed 0 --population 50 --generations 30 --output runs/tune-0
+
+Writes into the output directory: ``cbm_gains.yaml`` (the gain table, loadable by the ``cbm``
+node's ``gain_table_file`` parameter and by ``simulate``), ``ga_history.json`` (every generation's
+best/mean fitness, best gains, population and fitness), ``summary.json`` and, unless
+``--no-graph``, the re-check of each surface's best candidate on the node graph with its rosbag2
+(``<surface>-best/``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+from ebike_abs_controller.controller import load_controller_settings
+from ebike_abs_controller.gain_table import save_gain_table
+from ebike_abs_plant.config import ConfigError
+from ebike_abs_plant.tyre import SURFACES
+from ebike_abs_tuner.batch_runner import BatchRunner
+from ebike_abs_tuner.genetic_algorithm import GenerationResult
+from ebike_abs_tuner.tuning import (
+    SurfaceTuning,
+    TuningConfig,
+    gain_table,
+    load_tuning_config,
+    tune_surface,
+)
+
+GAIN_TABLE_FILE = 'cbm_gains.yaml'
+HISTORY_FILE = 'ga_history.json'
+SUMMARY_FILE = 'summary.json'
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Command-line interface of ``tune``."""
+    parser = argparse.ArgumentParser(
+        prog='tune', description='Tune the CBM gains per surface with a genetic algorithm.'
+    )
+    parser.add_argument(
+        '--surfaces', default='wet,snow,ice', help='comma-separated, of ' + ','.join(SURFACES)
+    )
+    parser.add_argument('--seed', type=int, default=0, help='GA seed (same seed, same result)')
+    parser.add_argument('--population', type=int, default=50, help='thesis table 3.2: 50')
+    parser.add_argument('--generations', type=int, default=30, help='thesis table 3.2: 30')
+    parser.add_argument('--output', type=Path, default=Path('runs/tune-0'), help='directory')
+    parser.add_argument(
+        '--fitness',
+        choices=('stop_distance', 'window_distance'),
+        default=None,
+        help='default: config/ga.yaml',
+    )
+    parser.add_argument('--untie-k3', action='store_true', help='tune k3 apart from k1')
+    parser.add_argument(
+        '--robust',
+        choices=('none', 'mean', 'worst'),
+        default=None,
+        help='fitness over the road seeds/classes of config/ga.yaml',
+    )
+    parser.add_argument(
+        '--no-graph',
+        action='store_true',
+        help='skip the re-check of the best candidates on the node graph',
+    )
+    return parser
+
+
+def parse_surfaces(text: str) -> list[str]:
+    """Surfaces of a comma-separated list, each checked."""
+    surfaces = [name.strip() for name in text.split(',') if name.strip()]
+    unknown = [name for name in surfaces if name not in SURFACES]
+    if not surfaces or unknown:
+        raise ConfigError(f'--surfaces {text!r}: unknown {unknown or "(empty)"}; known {SURFACES}')
+    return surfaces
+
+
+def configure(args: argparse.Namespace) -> TuningConfig:
+    """``config/ga.yaml`` with the command line's overrides."""
+    config = load_tuning_config()
+    ga = dataclasses.replace(
+        config.ga, seed=args.seed, population_size=args.population, generations=args.generations
+    )
+    search = dataclasses.replace(
+        config.search, tie_k1_k3=config.search.tie_k1_k3 and not args.untie_k3
+    )
+    fitness = config.fitness
+    if args.fitness is not None:
+        fitness = dataclasses.replace(fitness, kind=args.fitness)
+    if args.robust is not None:
+        fitness = dataclasses.replace(fitness, robust=args.robust)
+    return TuningConfig(ga=ga, search=search, fitness=fitness)
+
+
+def progress_printer(surface: str, started: float) -> Callable[[GenerationResult], None]:
+    """A GA callback printing one line per generation."""
+
+    def show(generation: GenerationResult) -> None:
+        print(
+            f'[tune] {surface:<4} generation {generation.generation:>3}: '
+            f'best {generation.best_fitness_so_far:8.3f} m, mean {generation.mean_fitness:8.3f} m,'
+            f' {time.perf_counter() - started:6.1f} s',
+            flush=True,
+        )
+
+    return show
+
+
+def history_record(result: SurfaceTuning, gene_names: tuple[str, ...]) -> dict[str, object]:
+    """JSON-ready GA history of one surface."""
+    return {
+        'surface': result.surface,
+        'gene_names': list(gene_names),
+        'best_gains': result.gains,
+        'best_fitness': result.fitness,
+        'generations': [
+            {
+                'generation': g.generation,
+                'best_fitness': g.best_fitness,
+                'mean_fitness': g.mean_fitness,
+                'best_fitness_so_far': g.best_fitness_so_far,
+                'best_genes_so_far': g.best_genes_so_far.tolist(),
+                'population': g.population.tolist(),
+                'fitness': [float(f) for f in g.fitness],
+            }
+            for g in result.ga.history
+        ],
+    }
+
+
+def run(args: argparse.Namespace) -> dict[str, object]:
+    """Tune every surface asked for and write the outputs; returns the summary."""
+    surfaces = parse_surfaces(args.surfaces)
+    config = configure(args)
+    runner = BatchRunner()
+    scenario = runner.model.simulation.default_scenario
+    output: Path = args.output
+    output.mkdir(parents=True, exist_ok=True)
+    results = []
+    started = time.perf_counter()
+    for surface in surfaces:
+        base = load_controller_settings(surface=surface).controller_params('cbm')
+        results.append(
+            tune_surface(
+                surface, config, runner, base, scenario, progress_printer(surface, started)
+            )
+        )
+    table = gain_table(results, seed=config.ga.seed)
+    save_gain_table(
+        output / GAIN_TABLE_FILE,
+        table,
+        header=(
+            f'CBM gains tuned by `tune --surfaces {",".join(surfaces)} --seed {config.ga.seed} '
+            f'--population {config.ga.population_size} --generations {config.ga.generations}` '
+            f'(fitness: {config.fitness.kind}, robust: {config.fitness.robust})'
+        ),
+    )
+    history = [history_record(r, config.search.gene_names) for r in results]
+    (output / HISTORY_FILE).write_text(json.dumps(history, indent=1))
+    summary: dict[str, object] = {
+        'elapsed_s': time.perf_counter() - started,
+        'surfaces': {
+            r.surface: {
+                'gains': r.gains,
+                'fitness': r.fitness,
+                'batch': r.episode,
+                'abs_off_distance_m': r.abs_off_distance_m,
+                'elapsed_s': r.elapsed_s,
+            }
+            for r in results
+        },
+    }
+    if not args.no_graph:
+        from ebike_abs_tuner.graph_check import recheck_on_graph
+
+        for r in results:
+            summary['surfaces'][r.surface]['graph'] = recheck_on_graph(
+                scenario.with_changes(surface=r.surface), r.gains, output / f'{r.surface}-best'
+            )
+    (output / SUMMARY_FILE).write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+def format_summary(summary: dict[str, object]) -> str:
+    """The gain table as printed at the end, like thesis table 3.4."""
+    lines = [
+        f'{"surface":<8}{"k1=k3 [m/s2]":>14}{"k3 [m/s2]":>11}{"delay k2 [s]":>14}'
+        f'{"batch [m]":>11}{"graph [m]":>11}{"ABS off [m]":>13}{"locked":>8}'
+    ]
+    for surface, entry in summary['surfaces'].items():
+        gains, batch = entry['gains'], entry['batch']
+        graph = entry.get('graph', {}).get('braking_distance_m')
+        graph_text = '-' if graph is None else f'{graph:.3f}'
+        lines.append(
+            f'{surface:<8}{gains["k1_mps2"]:>14.2f}{gains["k3_mps2"]:>11.2f}'
+            f'{gains["release_delay_s"]:>14.4f}{batch["braking_distance_m"]:>11.3f}'
+            f'{graph_text:>11}'
+            f'{entry["abs_off_distance_m"]:>13.3f}{str(batch["locked"]):>8}'
+        )
+    lines.append(f'total {summary["elapsed_s"]:.1f} s')
+    return '\n'.join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point; exit code 2 with one clear line on bad input."""
+    args = build_parser().parse_args(argv)
+    try:
+        summary = run(args)
+    except (ConfigError, ValueError, OSError) as error:
+        print(f'tune: error: {error}', file=sys.stderr)
+        return 2
+    print(format_summary(summary))
+    print(f'[tune] wrote {args.output / GAIN_TABLE_FILE}, {HISTORY_FILE}, {SUMMARY_FILE}')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -13,5 +13,5 @@ seed: 0                             # road-profile and sensor-noise seed
 substeps_per_period:
   dry: 10
   wet: 10
-  snow: 4
-  ice: 2
+  snow: 10
+  ice: 4

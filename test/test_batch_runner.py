@@ -1,0 +1,114 @@
+"""Batch runner: the same cores as the nodes, N episodes at once (no ROS)."""
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from ebike_abs_controller.controller import load_controller_settings
+from ebike_abs_plant.config import ConfigError
+from ebike_abs_tuner.batch_runner import TRACE_CHANNELS, BatchRunner
+
+
+@pytest.fixture(scope='module')
+def runner() -> BatchRunner:
+    return BatchRunner()
+
+
+def cbm(surface: str, k1: float, delay: float):
+    settings = load_controller_settings(
+        surface=surface, k1_mps2=k1, k3_mps2=k1, release_delay_s=delay
+    )
+    return settings.controller_params('cbm')
+
+
+def test_batch_equals_loop_of_single_episodes(runner):
+    default = runner.model.simulation.default_scenario
+    scenarios = [
+        default.with_changes(surface='wet'),
+        default.with_changes(surface='snow', road_class='C', seed=3),
+        default.with_changes(surface='dry', road_class='flat'),
+        default.with_changes(surface='wet', lever_rise_time_s=0.2),
+    ]
+    controllers = [
+        cbm('wet', 14.0, 0.02),
+        cbm('snow', 30.0, 0.05),
+        load_controller_settings(surface='dry').controller_params('none'),
+        load_controller_settings(surface='wet').controller_params('oracle'),
+    ]
+    batch = runner.run(scenarios, controllers)
+    for i, (scenario, controller) in enumerate(zip(scenarios, controllers, strict=True)):
+        single = runner.run([scenario], [controller])
+        np.testing.assert_allclose(single.kpis[0], batch.kpis[i], rtol=1e-12, atol=0.0)
+
+
+def test_abs_off_wet_locks_and_thesis_gains_do_not_prevent_it(runner):
+    wet = runner.model.simulation.default_scenario.with_changes(surface='wet')
+    settings = load_controller_settings(surface='wet')
+    off = runner.run([wet], [settings.controller_params('none')]).episode(0)
+    thesis = runner.run([wet], [cbm('wet', 16.38, 0.001)]).episode(0)
+    tuned = runner.run([wet], [cbm('wet', 14.2, 0.0206)]).episode(0)
+    assert off['locked'] and off['min_slip'] < -0.9 and off['release_cycles'] == 0
+    # a 1 ms release at 110 bar/s removes 0.11 bar: the thesis's wet gains cannot unlock the wheel
+    assert thesis['locked'] and thesis['release_cycles'] > 0
+    assert not tuned['locked']
+    assert tuned['braking_distance_m'] < off['braking_distance_m']
+
+
+def test_window_ends_episode_at_window_or_stop(runner):
+    default = runner.model.simulation.default_scenario
+    none = load_controller_settings(surface='wet').controller_params('none')
+    ice = runner.run([default.with_changes(surface='ice')], [none], window_s=0.85).episode(0)
+    dry = runner.run([default.with_changes(surface='dry')], [none], window_s=0.85).episode(0)
+    assert ice['end_time_s'] == pytest.approx(0.85) and not ice['stopped']
+    assert dry['stopped'] and dry['end_time_s'] < 0.85
+    # thesis table 3.3: 3.94 m on dry, 5.49 m on ice within 0.85 s
+    assert dry['braking_distance_m'] == pytest.approx(3.94, rel=0.02)
+    assert ice['braking_distance_m'] == pytest.approx(5.49, rel=0.06)
+
+
+def test_trace_is_consistent_with_kpis(runner):
+    wet = runner.model.simulation.default_scenario.with_changes(surface='wet')
+    result = runner.run([wet], [cbm('wet', 14.2, 0.0206)], record=True)
+    trace = result.trace(0)
+    episode = result.episode(0)
+    assert set(trace) == set(TRACE_CHANNELS)
+    period = runner.model.simulation.control_period_s
+    np.testing.assert_allclose(np.diff(trace['time_s']), period)
+    releases = np.sum((trace['command'][1:] == 2) & (trace['command'][:-1] != 2))
+    assert releases + (trace['command'][0] == 2) == episode['release_cycles']
+    assert trace['caliper_pressure_bar'].max() <= trace['lever_pressure_bar'].max() + 1e-9
+    assert trace['position_m'][-1] <= episode['braking_distance_m']
+    assert np.nanmin(trace['relaxed_slip']) >= episode['min_slip'] - 1e-12
+
+
+def test_cut_short_is_extrapolated_and_flagged(runner):
+    ice = runner.model.simulation.default_scenario.with_changes(surface='ice')
+    none = load_controller_settings(surface='ice').controller_params('none')
+    full = runner.run([ice], [none]).episode(0)
+    cut = runner.run([ice], [none], lock_abort_s=0.2).episode(0)
+    assert cut['cut_short'] and not full['cut_short']
+    assert cut['end_time_s'] < 1.0 < full['end_time_s']
+    assert cut['braking_distance_m'] == pytest.approx(full['braking_distance_m'], rel=0.5)
+
+
+def test_bad_input_is_refused(runner):
+    wet = runner.model.simulation.default_scenario.with_changes(surface='wet')
+    none = load_controller_settings(surface='wet').controller_params('none')
+    with pytest.raises(ValueError, match='do not pair'):
+        runner.run([wet, wet], [none, none, none])
+    with pytest.raises(ValueError, match='window_s'):
+        runner.run([wet], [none], window_s=math.nan)
+    with pytest.raises(ConfigError, match='mud'):
+        wet.with_changes(surface='mud')
+    with pytest.raises(ValueError, match='record=True'):
+        runner.run([wet], [none]).trace(0)
+
+
+def test_plant_step_refinement_barely_changes_a_closed_loop_stop(runner):
+    snow = runner.model.simulation.default_scenario.with_changes(surface='snow')
+    controller = dataclasses.replace(cbm('snow', 30.0, 0.05))
+    coarse = runner.run([snow], [controller]).braking_distance_m[0]
+    fine = runner.run([snow], [controller], substeps_scale=2).braking_distance_m[0]
+    assert abs(fine - coarse) / fine < 0.01

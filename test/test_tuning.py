@@ -1,0 +1,129 @@
+"""GA tuning of the CBM gains on the batch runner, and the tune / simulate CLIs."""
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from ebike_abs_controller.controller import load_controller_settings
+from ebike_abs_controller.gain_table import load_gain_table
+from ebike_abs_tuner import simulate, tune
+from ebike_abs_tuner.batch_runner import BatchRunner
+from ebike_abs_tuner.tuning import CandidateFitness, load_tuning_config, tune_surface
+
+
+@pytest.fixture(scope='module')
+def runner() -> BatchRunner:
+    return BatchRunner()
+
+
+def short_config(seed: int = 0):
+    config = load_tuning_config()
+    ga = dataclasses.replace(config.ga, population_size=20, generations=8, seed=seed)
+    return dataclasses.replace(config, ga=ga)
+
+
+def test_short_ga_on_wet_beats_thesis_gains_without_locking(runner):
+    base = load_controller_settings(surface='wet').controller_params('cbm')
+    scenario = runner.model.simulation.default_scenario
+    result = tune_surface('wet', short_config(), runner, base, scenario)
+    thesis = load_controller_settings(
+        surface='wet', k1_mps2=16.38, k3_mps2=16.38, release_delay_s=0.001
+    ).controller_params('cbm')
+    config = short_config()
+    fitness = CandidateFitness(
+        runner, scenario.with_changes(surface='wet'), thesis, config.search, config.fitness
+    )
+    thesis_fitness = fitness(np.array([[16.38, 0.001]]))[0]
+    assert not result.episode['locked']
+    assert result.gains['k1_mps2'] == result.gains['k3_mps2']  # tied, as in the thesis
+    assert result.fitness <= thesis_fitness
+    # unlocked, and not far from the ABS-off stop (which locks the wheel)
+    assert result.episode['braking_distance_m'] < 1.1 * result.abs_off_distance_m
+    history = result.ga.best_fitness_history
+    assert np.all(np.diff(np.minimum.accumulate(history)) <= 0)
+
+
+def test_same_seed_same_result_different_seed_differs(runner):
+    base = load_controller_settings(surface='wet').controller_params('cbm')
+    scenario = runner.model.simulation.default_scenario
+    first = tune_surface('wet', short_config(seed=3), runner, base, scenario)
+    again = tune_surface('wet', short_config(seed=3), runner, base, scenario)
+    other = tune_surface('wet', short_config(seed=4), runner, base, scenario)
+    assert first.gains == again.gains and first.fitness == again.fitness
+    assert not np.array_equal(first.ga.history[0].population, other.ga.history[0].population)
+
+
+def test_tune_cli_writes_a_gain_table_the_cbm_settings_load(tmp_path, capsys):
+    out = tmp_path / 'tune'
+    code = tune.main(
+        [
+            '--surfaces',
+            'wet',
+            '--population',
+            '8',
+            '--generations',
+            '2',
+            '--output',
+            str(out),
+            '--no-graph',
+        ]
+    )
+    assert code == 0
+    table = load_gain_table(out / 'cbm_gains.yaml')
+    assert set(table) == {'wet'} and table['wet'].seed == 0
+    history = json.loads((out / 'ga_history.json').read_text())
+    assert len(history[0]['generations']) == 2
+    assert len(history[0]['generations'][0]['population']) == 8
+    settings = load_controller_settings(surface='wet', gain_table_file=str(out / 'cbm_gains.yaml'))
+    assert settings.controller_params('cbm').cbm.k1_mps2 == pytest.approx(table['wet'].k1_mps2)
+    assert 'wet' in capsys.readouterr().out
+
+
+def test_tune_cli_refuses_unknown_surface(tmp_path, capsys):
+    assert tune.main(['--surfaces', 'wet,mud', '--output', str(tmp_path), '--no-graph']) == 2
+    assert 'mud' in capsys.readouterr().err
+
+
+def test_simulate_json_has_the_documented_keys(capsys):
+    assert simulate.main(['--surface', 'dry', '--abs', 'off', '--road', 'flat', '--json']) == 0
+    result = json.loads(capsys.readouterr().out)
+    for key in (
+        'braking_distance_m',
+        'stop_time_s',
+        'locked',
+        'min_slip',
+        'release_cycles',
+        'peak_fx_n',
+        'mean_decel_mps2',
+        'scenario',
+    ):
+        assert key in result
+    assert result['braking_distance_m'] == pytest.approx(3.94, rel=0.02)
+    assert result['peak_fx_n'] == pytest.approx(1200, rel=0.05)
+    assert not result['locked']
+
+
+def test_simulate_uses_the_gain_table_and_explicit_gains(capsys):
+    assert simulate.main(['--surface', 'snow', '--json']) == 0
+    table_run = json.loads(capsys.readouterr().out)
+    assert table_run['scenario']['k1_mps2'] == load_gain_table()['snow'].k1_mps2
+    assert simulate.main(['--surface', 'snow', '--k1', '20', '--k2', '0.03', '--json']) == 0
+    explicit = json.loads(capsys.readouterr().out)
+    assert explicit['scenario']['k3_mps2'] == 20.0
+    assert explicit['scenario']['release_delay_s'] == 0.03
+
+
+@pytest.mark.parametrize(
+    'argv, fragment',
+    [
+        (['--surface', 'ice', '--k1', '-5'], 'k1_mps2'),
+        (['--initial-speed-kmh', '5', '--stop-speed-kmh', '8'], 'stop_speed_kmh'),
+        (['--window-s', '-1'], 'window-s'),
+    ],
+)
+def test_simulate_bad_values_give_one_clear_line(argv, fragment, capsys):
+    assert simulate.main(argv) == 2
+    err = capsys.readouterr().err
+    assert fragment in err and 'Traceback' not in err

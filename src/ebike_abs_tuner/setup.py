@@ -42,6 +42,9 @@ setup(
     license='Apache-2.0',
     extras_require={'test': ['pytest']},
     entry_points={
-        'console_scripts': [],
+        'console_scripts': [
+            'simulate = ebike_abs_tuner.simulate:main',
+            'tune = ebike_abs_tuner.tune:main',
+        ],
     },
 )

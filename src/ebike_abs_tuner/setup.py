@@ -45,6 +45,7 @@ setup(
         'console_scripts': [
             'simulate = ebike_abs_tuner.simulate:main',
             'tune = ebike_abs_tuner.tune:main',
+            'tuner = ebike_abs_tuner.tuner_node:main',
         ],
     },
 )

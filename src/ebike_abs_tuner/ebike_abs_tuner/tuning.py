@@ -208,18 +208,36 @@ class CandidateFitness:
 
     def score(self, result: BatchResult) -> np.ndarray:
         """Penalised distance (N,) of one batch (see the module docstring)."""
-        distance = result.braking_distance_m.copy()
-        penalty = np.where(result.locked, self.settings.lock_penalty_m, 0.0)
-        if self.window_s == 0.0:
-            unfinished = ~result.stopped
-            kpis = [result.episode(i) for i in np.flatnonzero(unfinished)]
-            for i, episode in zip(np.flatnonzero(unfinished), kpis, strict=True):
-                if not episode['cut_short']:
-                    stop = result.scenarios[i].stop_speed_mps
-                    decel = max(episode['mean_decel_mps2'], 0.1)
-                    distance[i] += max(episode['end_speed_mps'] ** 2 - stop**2, 0.0) / (2 * decel)
-                penalty[i] = self.settings.lock_penalty_m
-        return distance + penalty
+        return np.array(
+            [
+                penalised_distance(
+                    result.episode(i),
+                    result.scenarios[i].stop_speed_mps,
+                    self.settings,
+                    windowed=self.window_s > 0.0,
+                )
+                for i in range(result.kpis.shape[0])
+            ]
+        )
+
+
+def penalised_distance(
+    episode: dict, stop_speed_mps: float, settings: FitnessSettings, *, windowed: bool
+) -> float:
+    """Fitness of one episode's KPIs (batch runner or graph): distance plus penalties.
+
+    ``episode`` has the keys of :meth:`BatchResult.episode` (braking_distance_m, locked, stopped,
+    cut_short, end_speed_mps, mean_decel_mps2).
+    """
+    distance = float(episode['braking_distance_m'])
+    penalty = settings.lock_penalty_m if episode['locked'] else 0.0
+    if not windowed and not episode['stopped']:
+        if not episode.get('cut_short', False):
+            decel = max(float(episode['mean_decel_mps2']), 0.1)
+            remaining = float(episode['end_speed_mps']) ** 2 - stop_speed_mps**2
+            distance += max(remaining, 0.0) / (2.0 * decel)
+        penalty = settings.lock_penalty_m
+    return distance + penalty
 
 
 @dataclass(frozen=True)

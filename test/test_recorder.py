@@ -1,0 +1,245 @@
+"""Tests of the ``recorder`` node: real processes, real DDS (loopback), real rosbag2 files."""
+
+import os
+import signal
+import subprocess
+import sys
+from contextlib import contextmanager
+
+import pytest
+
+pytest.importorskip('ebike_abs_msgs')
+
+from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
+from ebike_abs_msgs.msg import PlantState, ValveCommand  # noqa: E402
+from rclpy.parameter import Parameter  # noqa: E402
+from rclpy.qos import (  # noqa: E402
+    DurabilityPolicy,
+    QoSProfile,
+    ReliabilityPolicy,
+    qos_profile_sensor_data,
+)
+from rosbags.highlevel import AnyReader  # noqa: E402
+from rosbags.interfaces import QosReliability  # noqa: E402
+from rosgraph_msgs.msg import Clock  # noqa: E402
+from std_msgs.msg import Bool, Float64, String  # noqa: E402
+
+from ebike_abs_tuner.bag_io import read_bag  # noqa: E402
+from ebike_abs_tuner.recorder_node import Recorder, default_output_path  # noqa: E402
+from ros_helpers import filled_message, spin_until, wait_for_match  # noqa: E402
+
+START_TIMEOUT_S = 30.0  # a node process starts in 0.3-0.4 s; generous for VM stalls
+LATCHED = QoSProfile(
+    depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL
+)
+RECORDED = ['/plant/state', '/abs/valve_command', '/brake/lever_pressure', '/clock']
+
+
+@contextmanager
+def recorder_process(*parameters: str):
+    """Run ``python -m ebike_abs_tuner.recorder_node`` with ``-p`` parameters; kill it at the end."""
+    command = [sys.executable, '-m', 'ebike_abs_tuner.recorder_node', '--ros-args']
+    for parameter in parameters:
+        command += ['-p', parameter]
+    process = subprocess.Popen(
+        command,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env=dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST'),
+    )
+    try:
+        yield process
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
+
+
+class StatusListener:
+    """Latest ``/diagnostics`` status of the recorder, as ``{key: value}``."""
+
+    def __init__(self, node):
+        self.values: dict[str, str] = {}
+        self.ready = False
+        node.create_subscription(DiagnosticArray, '/diagnostics', self._on_status, 10)
+        node.create_subscription(Bool, '/recorder/ready', self._on_ready, LATCHED)
+
+    def _on_status(self, message):
+        for status in message.status:
+            if status.name == '/recorder':
+                self.values = {kv.key: kv.value for kv in status.values}
+
+    def _on_ready(self, message):
+        self.ready = message.data
+
+    def messages(self, topic: str) -> int:
+        return int(self.values.get(f'{topic} messages', 0))
+
+
+def same(expected, actual) -> bool:
+    """Whether an rclpy message and a rosbags-decoded message hold the same field values."""
+    if hasattr(expected, 'get_fields_and_field_types'):
+        return all(
+            same(getattr(expected, f), getattr(actual, f))
+            for f in expected.get_fields_and_field_types()
+        )
+    return expected == actual
+
+
+def decoded(bag):
+    """Decode every message of a bag with rosbags alone: {topic: [message, ...]}."""
+    topics = {}
+    with AnyReader([bag]) as reader:
+        for connection, _, data in reader.messages():
+            message = reader.deserialize(data, connection.msgtype)
+            topics.setdefault(connection.topic, []).append(message)
+    return topics
+
+
+@pytest.mark.parametrize(
+    ('signal_number', 'storage'), [(signal.SIGINT, 'mcap'), (signal.SIGTERM, 'sqlite3')]
+)
+def test_signal_mid_run_leaves_a_readable_bag_with_everything_received(
+    tmp_path, make_node, ros_executor, signal_number, storage
+):
+    node = make_node('recorder_test_publisher')
+    status = StatusListener(node)
+    lever = node.create_publisher(Float64, '/brake/lever_pressure', LATCHED)
+    lever.publish(Float64(data=70.0))  # latched before the recorder exists
+    plant = node.create_publisher(PlantState, '/plant/state', qos_profile_sensor_data)
+    valve = node.create_publisher(ValveCommand, '/abs/valve_command', 10)
+    clock = node.create_publisher(Clock, '/clock', 10)
+    bag = tmp_path / 'run' / 'bag'
+    with recorder_process(
+        f'output_path:={bag}', f'storage:={storage}', f'topics:=[{", ".join(RECORDED)}]'
+    ) as process:
+        assert spin_until(ros_executor, lambda: status.ready, START_TIMEOUT_S), 'never ready'
+        for publisher in (plant, valve, clock, lever):
+            assert wait_for_match(ros_executor, publisher), f'{publisher.topic_name} unmatched'
+
+        sent_plant, sent_valve = [], []
+
+        def publish(k):
+            clock.publish(Clock(clock=filled_message(Clock, seed=k).clock))
+            state = filled_message(PlantState, seed=k)
+            state.step = k
+            plant.publish(state)
+            sent_plant.append(state)
+            command = ValveCommand(step=k, command=k % 3)
+            command.header.stamp.sec = k
+            valve.publish(command)
+            sent_valve.append(command)
+
+        for k in range(20):
+            publish(k)
+            ros_executor.spin_once(timeout_sec=0.0)
+        assert spin_until(
+            ros_executor,
+            lambda: status.messages('/abs/valve_command') == 20
+            and status.messages('/plant/state') == 20
+            and status.messages('/brake/lever_pressure') == 1,
+            START_TIMEOUT_S,
+        ), f'recorder status: {status.values}'
+        for k in range(20, 50):  # still publishing when the signal arrives
+            publish(k)
+        process.send_signal(signal_number)
+        output, _ = process.communicate(timeout=START_TIMEOUT_S)
+
+    assert process.returncode == 0, output
+    assert 'Traceback' not in output, output
+    assert f'bag {bag} closed' in output, output
+    topics = decoded(bag)
+    assert 20 <= len(topics['/abs/valve_command']) <= 50
+    for expected, actual in zip(sent_valve, topics['/abs/valve_command'], strict=False):
+        assert same(expected, actual)  # reliable: an in-order prefix of what was sent
+    by_step = {state.step: state for state in sent_plant}
+    recorded_steps = [m.step for m in topics['/plant/state']]
+    assert len(recorded_steps) >= 20
+    assert recorded_steps == sorted(set(recorded_steps))
+    for actual in topics['/plant/state']:
+        assert same(by_step[actual.step], actual)
+    assert [m.data for m in topics['/brake/lever_pressure']] == [70.0]
+    assert len(topics['/clock']) >= 20
+
+
+def test_bad_storage_is_one_clear_line_and_exit_code_2(tmp_path):
+    with recorder_process(f'output_path:={tmp_path / "bag"}', 'storage:=zip') as process:
+        output, _ = process.communicate(timeout=START_TIMEOUT_S)
+    assert process.returncode == 2, output
+    assert "storage 'zip' is not one of ['mcap', 'sqlite3']" in output
+    assert 'Traceback' not in output
+
+
+def test_existing_output_path_is_refused(tmp_path):
+    (tmp_path / 'bag').mkdir()
+    with recorder_process(f'output_path:={tmp_path / "bag"}') as process:
+        output, _ = process.communicate(timeout=START_TIMEOUT_S)
+    assert process.returncode == 2, output
+    assert 'exists already' in output
+    assert 'Traceback' not in output
+
+
+def test_sim_time_stamps_and_discovered_topic(tmp_path, ros_context, ros_executor, make_node):
+    bag = tmp_path / 'bag'
+    recorder = Recorder(
+        context=ros_context,
+        parameter_overrides=[
+            Parameter('output_path', value=str(bag)),
+            Parameter('topics', value=['/clock', '/abs/valve_command', '/custom/text']),
+            Parameter('use_sim_time', value=True),
+        ],
+    )
+    ros_executor.add_node(recorder)
+    try:
+        node = make_node('sim_time_publisher')
+        clock = node.create_publisher(Clock, '/clock', 10)
+        valve = node.create_publisher(ValveCommand, '/abs/valve_command', 10)
+        text = node.create_publisher(String, '/custom/text', qos_profile_sensor_data)
+        assert not recorder.ready  # /custom/text has no known type and no publisher yet
+        assert spin_until(ros_executor, lambda: recorder.ready, START_TIMEOUT_S)
+        for publisher in (clock, valve, text):
+            assert wait_for_match(ros_executor, publisher)
+        assert set(recorder.matched_publisher_counts()) == {
+            '/clock',
+            '/abs/valve_command',
+            '/custom/text',
+        }
+        assert recorder.matched_publisher_counts()['/abs/valve_command'] == 1
+
+        sim_ns = 42_500_000_000
+        message = Clock()
+        message.clock.sec, message.clock.nanosec = 42, 500_000_000
+        clock.publish(message)
+        assert spin_until(
+            ros_executor, lambda: recorder.get_clock().now().nanoseconds == sim_ns, 10.0
+        )
+        valve.publish(ValveCommand(step=7, command=ValveCommand.RELEASE))
+        text.publish(String(data='hello'))
+        assert spin_until(
+            ros_executor,
+            lambda: recorder.message_counts().get('/abs/valve_command') == 1
+            and recorder.message_counts().get('/custom/text') == 1,
+            10.0,
+        ), recorder.message_counts()
+    finally:
+        ros_executor.remove_node(recorder)
+        recorder.close()
+        recorder.destroy_node()
+
+    series = read_bag(bag)
+    assert series['/abs/valve_command'].log_time_ns.tolist() == [sim_ns]
+    assert series['/abs/valve_command']['command'].tolist() == [ValveCommand.RELEASE]
+    assert series['/custom/text'].msgtype == 'std_msgs/msg/String'
+    assert decoded(bag)['/custom/text'][0].data == 'hello'
+    with AnyReader([bag]) as reader:
+        (connection,) = [c for c in reader.connections if c.topic == '/custom/text']
+        # the best-effort publisher's QoS was adopted (a reliable reader would not match it)
+        assert connection.ext.offered_qos_profiles[0].reliability == QosReliability.BEST_EFFORT
+
+
+def test_default_output_path_is_timestamped_under_runs():
+    from datetime import UTC, datetime
+
+    path = default_output_path(datetime(2026, 1, 2, 3, 4, 5, tzinfo=UTC))
+    assert str(path) == 'runs/20260102T030405Z/bag'

@@ -1,5 +1,14 @@
-# PLACEHOLDER: filled in by the plant/controller/tuner work.
-# ROS 2 parameters file of the plant node (ros2 run ... --ros-args --params-file plant.params.yaml).
-# Created empty so the workspace builds; setup.py fails the build if a listed config file is missing.
+# ROS 2 parameters of the `plant` node:
+#   ros2 run ebike_abs_plant plant --ros-args --params-file plant.params.yaml
+# The scenario parameters (surface, road_class, seed, initial_speed_kmh, lever_pressure_bar,
+# lever_rise_time_s, stop_speed_kmh, max_duration_s) default to config/simulation.yaml and the
+# physics comes from bike.yaml, tyres.yaml and road.yaml: set them here only to override those.
 /**:
-  ros__parameters: {}
+  ros__parameters:
+    mode: lockstep                  # lockstep (deterministic handshake) or realtime (wall clock)
+    lockstep_timeout_s: 10.0        # wall-clock time without progress before failing (exit 1)
+    retransmit_period_s: 0.02       # wall-clock period of re-sending a state still unanswered
+    autostart: true                 # false: wait for the ~/start service (std_srvs/Trigger)
+    wait_for_subscribers: 1         # plant/state subscriptions to wait for before step 0
+    exit_on_finish: false           # shut down once the episode has finished
+    time_offset_s: 0.0              # simulated time of step 0

@@ -1,5 +1,8 @@
-# PLACEHOLDER: filled in by the plant/controller/tuner work.
-# ROS 2 parameters file of the valve_actuator node (ros2 run ... --ros-args --params-file valve_actuator.params.yaml).
-# Created empty so the workspace builds; setup.py fails the build if a listed config file is missing.
+# ROS 2 parameters of the `valve_actuator` node:
+#   ros2 run ebike_abs_plant valve_actuator --ros-args --params-file valve_actuator.params.yaml
+# The valve timing (max_switch_rate_hz, hold_close_delay_s, hold_open_delay_s,
+# release_open_delay_s, release_close_delay_s) defaults to config/valves.yaml: set it here only to
+# override that.
 /**:
-  ros__parameters: {}
+  ros__parameters:
+    use_sim_time: true              # the plant's /clock (lock-step simulation)

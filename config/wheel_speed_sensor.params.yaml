@@ -1,5 +1,8 @@
-# PLACEHOLDER: filled in by the plant/controller/tuner work.
-# ROS 2 parameters file of the wheel_speed_sensor node (ros2 run ... --ros-args --params-file wheel_speed_sensor.params.yaml).
-# Created empty so the workspace builds; setup.py fails the build if a listed config file is missing.
+# ROS 2 parameters of the `wheel_speed_sensor` node:
+#   ros2 run ebike_abs_plant wheel_speed_sensor --ros-args --params-file wheel_speed_sensor.params.yaml
+# The sensor model (mode, sample_rate_hz, teeth_per_revolution, edge_timer_resolution_s,
+# edge_jitter_s, latency_s, speed_noise_radps) defaults to config/sensor.yaml and `seed` to the
+# seed of config/simulation.yaml: set them here only to override those.
 /**:
-  ros__parameters: {}
+  ros__parameters:
+    use_sim_time: true              # the plant's /clock (lock-step simulation)

@@ -14,8 +14,10 @@ config_files = [
     for name in (
         'bike.yaml',
         'tyres.yaml',
+        'road.yaml',
         'sensor.yaml',
         'valves.yaml',
+        'simulation.yaml',
         'plant.params.yaml',
         'wheel_speed_sensor.params.yaml',
         'valve_actuator.params.yaml',
@@ -47,6 +49,10 @@ setup(
     license='Apache-2.0',
     extras_require={'test': ['pytest']},
     entry_points={
-        'console_scripts': [],
+        'console_scripts': [
+            'plant = ebike_abs_plant.plant_node:main',
+            'wheel_speed_sensor = ebike_abs_plant.wheel_speed_sensor_node:main',
+            'valve_actuator = ebike_abs_plant.valve_actuator_node:main',
+        ],
     },
 )

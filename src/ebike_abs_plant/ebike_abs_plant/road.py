@@ -3,8 +3,12 @@
 The displacement PSD of a class is ``G_d(n) = G_d(n0) (n / n0)^-w`` [m^3] with ``n0 = 0.1``
 cycles/m and waviness ``w = 2``. A profile is the sum of cosines with amplitudes
 ``sqrt(2 G_d(n_k) dn)`` and uniformly random phases over the band ``[n_min, n_max]``, built with one
-inverse real FFT, so its mean-square equals the integral of ``G_d`` over the band (the class's
-expected RMS) without any rescaling. Seeded: one seed, one profile.
+inverse real FFT on the profile's frequency grid ``n_k = k dn``, ``dn = 1 / length``. Its
+periodogram is ``G_d(n_k)`` at every bin of the band and its mean-square is ``sum_k G_d(n_k) dn``,
+the band integral of ``G_d`` on that grid, without any rescaling. That sum lacks the part of the
+band below the lowest bin (the longest wavelengths): with the default 200 m and
+``n_min = 0.011`` cycles/m the RMS is 7 % below ``sqrt(integral of G_d from n_min to n_max)``.
+Seeded: one seed, one profile.
 """
 
 from __future__ import annotations

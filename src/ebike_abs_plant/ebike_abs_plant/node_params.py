@@ -1,0 +1,292 @@
+"""Shared helpers of the plant-side nodes: ranged parameter declaration, spinning, start-up errors.
+
+Parameters are declared with a :class:`rcl_interfaces.msg.ParameterDescriptor` carrying a
+``FloatingPointRange`` / ``IntegerRange`` (so ``ros2 param describe`` shows the range and rclpy
+refuses values outside it) or, for strings, the allowed choices in its description. Ranges and
+defaults come from the cores' dataclasses and YAML loaders (:func:`dataclass_specs`), so
+``config/`` stays the single source of truth. Every refusal is a :class:`ParameterError` that
+names the parameter, the value and the allowed range; ``main()`` of each node logs it and exits
+with :data:`EXIT_BAD_PARAMETER` instead of printing a traceback.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import math
+import os
+import re
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import rclpy
+from builtin_interfaces.msg import Time
+from rcl_interfaces.msg import (
+    FloatingPointRange,
+    IntegerRange,
+    ParameterDescriptor,
+    ParameterType,
+    SetParametersResult,
+)
+from rclpy.context import Context
+from rclpy.exceptions import (
+    InvalidParameterTypeException,
+    InvalidParameterValueException,
+    ParameterException,
+)
+from rclpy.executors import Executor, SingleThreadedExecutor
+from rclpy.experimental import EventsExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+
+from ebike_abs_plant.config import ConfigError
+
+ParameterValue = bool | int | float | str
+
+EXIT_BAD_PARAMETER = 2
+EXECUTOR_ENV = 'EBIKE_ABS_EXECUTOR'
+EXECUTORS = ('events', 'single_threaded')
+# EventsExecutor.spin_once() without a timeout blocks in C++ holding the GIL (rclpy 7.1.6, which is
+# what rclpy.spin() calls), so the nodes spin with this finite timeout instead.
+SPIN_TIMEOUT_S = 0.1
+INT64_MAX = 2**63 - 1
+SEED_MAX = 2**31 - 1
+NS_PER_S = 1_000_000_000
+
+
+class ParameterError(ConfigError):
+    """A node parameter is missing, of the wrong type or out of range."""
+
+
+@dataclass(frozen=True)
+class ParameterSpec:
+    """One declared node parameter.
+
+    Attributes
+    ----------
+    name : str
+        Parameter name.
+    default : bool, int, float or str
+        Default value; its Python type fixes the parameter type.
+    description : str
+        What the parameter means, with its unit.
+    minimum, maximum : float or int, optional
+        Inclusive range of a numeric parameter (a ``FloatingPointRange`` / ``IntegerRange``).
+    choices : tuple of str
+        Allowed values of a string parameter (empty: any string).
+    """
+
+    name: str
+    default: ParameterValue
+    description: str
+    minimum: float | None = None
+    maximum: float | None = None
+    choices: tuple[str, ...] = ()
+
+    def descriptor(self) -> ParameterDescriptor:
+        """The ``ParameterDescriptor`` (type, description, range) of this parameter."""
+        descriptor = ParameterDescriptor(name=self.name, description=self.description)
+        if isinstance(self.default, bool):
+            descriptor.type = ParameterType.PARAMETER_BOOL
+        elif isinstance(self.default, int):
+            descriptor.type = ParameterType.PARAMETER_INTEGER
+            descriptor.integer_range = [
+                IntegerRange(
+                    from_value=int(self.minimum if self.minimum is not None else -INT64_MAX),
+                    to_value=int(self.maximum if self.maximum is not None else INT64_MAX),
+                    step=0,
+                )
+            ]
+        elif isinstance(self.default, float):
+            descriptor.type = ParameterType.PARAMETER_DOUBLE
+            descriptor.floating_point_range = [
+                FloatingPointRange(
+                    from_value=float(self.minimum if self.minimum is not None else -math.inf),
+                    to_value=float(self.maximum if self.maximum is not None else math.inf),
+                    step=0.0,
+                )
+            ]
+        else:
+            descriptor.type = ParameterType.PARAMETER_STRING
+            if self.choices:
+                descriptor.description += f' (one of: {", ".join(self.choices)})'
+        return descriptor
+
+    def check(self, value: ParameterValue) -> None:
+        """Raise :class:`ParameterError` if ``value`` is not one of the string choices."""
+        if self.choices and value not in self.choices:
+            raise ParameterError(
+                f'parameter {self.name} = {value!r} is not one of {list(self.choices)}'
+            )
+
+
+def dataclass_specs(
+    cls: type,
+    defaults: Any,
+    descriptions: Mapping[str, str],
+    *,
+    maxima: Mapping[str, float] | None = None,
+    choices: Mapping[str, tuple[str, ...]] | None = None,
+) -> list[ParameterSpec]:
+    """Parameter specs of the fields of config dataclass ``cls``.
+
+    Parameters
+    ----------
+    cls : type
+        A dataclass of the cores whose numeric fields are declared with
+        :func:`ebike_abs_plant.config.bounded`; their ranges become the descriptor ranges (a
+        strict minimum is checked again when the dataclass is built from the values).
+    defaults : instance of ``cls``
+        Default values, normally loaded from ``config/``.
+    descriptions : mapping
+        Description of each field to declare; only these fields are declared, in this order.
+    maxima : mapping, optional
+        Upper limits for fields the dataclass leaves unbounded above.
+    choices : mapping, optional
+        Allowed values of string fields.
+    """
+    fields = {field.name: field for field in dataclasses.fields(cls)}
+    specs = []
+    for name, description in descriptions.items():
+        metadata = fields[name].metadata
+        maximum = metadata.get('maximum')
+        if maximum is None and maxima is not None:
+            maximum = maxima.get(name)
+        specs.append(
+            ParameterSpec(
+                name=name,
+                default=getattr(defaults, name),
+                description=description,
+                minimum=metadata.get('minimum'),
+                maximum=maximum,
+                choices=(choices or {}).get(name, ()),
+            )
+        )
+    return specs
+
+
+def declare_parameters(node: Node, specs: Iterable[ParameterSpec]) -> dict[str, ParameterValue]:
+    """Declare ``specs`` on ``node`` and return their values (overrides applied).
+
+    Raises
+    ------
+    ParameterError
+        An override has the wrong type, is out of range or is not an allowed choice.
+    """
+    values: dict[str, ParameterValue] = {}
+    for spec in specs:
+        try:
+            parameter = node.declare_parameter(spec.name, spec.default, spec.descriptor())
+        except InvalidParameterTypeException as error:
+            hint = ' (write it with a decimal point, e.g. 25.0)' if _is_float(spec) else ''
+            raise ParameterError(f'parameter {spec.name}: {_reason(error, spec)}{hint}') from None
+        except InvalidParameterValueException as error:
+            value = re.search(r'value: (\S+)$', _reason(error, spec))
+            raise ParameterError(
+                f'parameter {spec.name} = {value.group(1) if value else "?"} is out of its '
+                f'range [{spec.minimum}, {spec.maximum}] ({spec.description})'
+            ) from None
+        spec.check(parameter.value)
+        values[spec.name] = parameter.value
+    return values
+
+
+def changed_values(
+    parameters: Iterable[Parameter], specs: Mapping[str, ParameterSpec]
+) -> dict[str, ParameterValue]:
+    """Values of a set-parameters request restricted to ``specs``, with string choices checked."""
+    values = {}
+    for parameter in parameters:
+        spec = specs.get(parameter.name)
+        if spec is not None:
+            spec.check(parameter.value)
+            values[parameter.name] = parameter.value
+    return values
+
+
+def accept() -> SetParametersResult:
+    """A successful set-parameters result."""
+    return SetParametersResult(successful=True)
+
+
+def refuse(reason: str) -> SetParametersResult:
+    """A refused set-parameters result with its ``reason``."""
+    return SetParametersResult(successful=False, reason=reason)
+
+
+def make_executor(context: Context | None = None) -> Executor:
+    """The executor the nodes spin in: ``$EBIKE_ABS_EXECUTOR`` (``events`` by default).
+
+    ``events`` is :class:`rclpy.experimental.EventsExecutor` (several times faster per message
+    than ``single_threaded``, :class:`rclpy.executors.SingleThreadedExecutor`).
+    """
+    kind = os.environ.get(EXECUTOR_ENV, 'events')
+    if kind == 'events':
+        return EventsExecutor(context=context)
+    if kind == 'single_threaded':
+        return SingleThreadedExecutor(context=context)
+    raise ConfigError(f'{EXECUTOR_ENV}={kind!r} is not one of {list(EXECUTORS)}')
+
+
+def spin(node: Node, executor: Executor) -> None:
+    """Run ``node``'s callbacks in ``executor`` until its context shuts down.
+
+    Same as :func:`rclpy.spin` except for the finite wait per turn (see ``SPIN_TIMEOUT_S``).
+    """
+    executor.add_node(node)
+    try:
+        while executor.context.ok():
+            executor.spin_once(timeout_sec=SPIN_TIMEOUT_S)
+    finally:
+        executor.remove_node(node)
+
+
+def report_startup_error(node_name: str, error: Exception) -> int:
+    """Log why a node could not start (no traceback), shut rclpy down, return the exit code."""
+    rclpy.logging.get_logger(node_name).error(f'cannot start: {error}')
+    rclpy.try_shutdown()
+    return EXIT_BAD_PARAMETER
+
+
+class StepKind(enum.Enum):
+    """How a sample of the lock-step stream relates to the last one a node processed."""
+
+    NEW = 'new'  # the next step: process it
+    RESET = 'reset'  # the first sample, or step 0 again (a new episode): reset, then process
+    REPEAT = 'repeat'  # the step just processed (a retransmit): answer again, touch nothing
+    STALE = 'stale'  # an older step (late or reordered): drop it
+
+
+def classify_step(step: int, last_step: int | None) -> StepKind:
+    """Classify ``step`` against ``last_step`` (None before the first sample), see StepKind."""
+    if last_step is not None and step == last_step:
+        return StepKind.REPEAT
+    if last_step is None or step == 0:
+        return StepKind.RESET
+    if step < last_step:
+        return StepKind.STALE
+    return StepKind.NEW
+
+
+def stamp_seconds(stamp: Time) -> float:
+    """A ``builtin_interfaces/Time`` in seconds."""
+    return stamp.sec + stamp.nanosec * 1e-9
+
+
+def seconds_stamp(time_s: float) -> Time:
+    """Seconds as a ``builtin_interfaces/Time``; times before 0 (never happened) give 0."""
+    if not time_s > 0.0:
+        return Time()
+    nanoseconds = round(time_s * NS_PER_S)
+    return Time(sec=nanoseconds // NS_PER_S, nanosec=nanoseconds % NS_PER_S)
+
+
+def _is_float(spec: ParameterSpec) -> bool:
+    return isinstance(spec.default, float)
+
+
+def _reason(error: ParameterException, spec: ParameterSpec) -> str:
+    """The message of an rclpy parameter exception without its generic head and name tail."""
+    text = str(error).removesuffix(f': {spec.name}')
+    return text.split('Reason: ', 1)[-1]

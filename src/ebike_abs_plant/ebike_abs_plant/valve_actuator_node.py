@@ -1,0 +1,176 @@
+"""ROS 2 node ``valve_actuator``: the modulator's two solenoid valves (thesis section 2.5).
+
+Subscribes ``abs/valve_command`` (ebike_abs_msgs/ValveCommand) and publishes ``abs/valve_state``
+(ebike_abs_msgs/ValveState), both reliable with depth 10 (names relative to the node's namespace).
+Each command goes through :func:`ebike_abs_plant.valve_timing.update_valves` at the command's
+stamp (the switching-rate limit and the opening/closing delays); the state published carries the
+command's ``step`` and stamp, the valve states that hold from that time on, when each valve last
+changed state and the switch and refused-switch counts.
+
+Idempotent for the lock-step handshake: a command with the same step as the last one processed is
+answered with the previous ValveState again without touching the valve state; a step going back to
+0 (a new episode) resets the valves; an older step is dropped. A command code that is not APPLY,
+HOLD or RELEASE is logged as an error and acted on as APPLY, the de-energised state of a real
+modulator. Parameter changes are validated at once and take effect at the next reset.
+
+Parameters: those of ``config/valves.yaml`` (defaults from there).
+"""
+
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+import rclpy
+from rcl_interfaces.msg import SetParametersResult
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from std_msgs.msg import Header
+
+from ebike_abs_msgs.msg import ValveCommand, ValveState
+from ebike_abs_plant import valve_timing as vt
+from ebike_abs_plant.config import ConfigError, from_mapping
+from ebike_abs_plant.node_params import (
+    ParameterValue,
+    StepKind,
+    accept,
+    changed_values,
+    classify_step,
+    dataclass_specs,
+    declare_parameters,
+    make_executor,
+    refuse,
+    report_startup_error,
+    seconds_stamp,
+    spin,
+    stamp_seconds,
+)
+
+NODE_NAME = 'valve_actuator'
+VALVE_DESCRIPTIONS = {
+    'max_switch_rate_hz': 'each valve changes state at most this often, Hz (50: 20 ms apart)',
+    'hold_close_delay_s': 'hold (inlet) valve closing time, s',
+    'hold_open_delay_s': 'hold (inlet) valve opening time, s',
+    'release_open_delay_s': 'release (outlet) valve opening time, s',
+    'release_close_delay_s': 'release (outlet) valve closing time, s',
+}
+VALVE_MAXIMA = {'max_switch_rate_hz': 1.0e4}
+COMMANDS = (vt.COMMAND_APPLY, vt.COMMAND_HOLD, vt.COMMAND_RELEASE)
+
+
+class ValveActuatorNode(Node):
+    """The ``valve_actuator`` node (see the module docstring).
+
+    Parameters
+    ----------
+    **node_options
+        Passed to :class:`rclpy.node.Node` (``context``, ``namespace``, ``parameter_overrides``...).
+
+    Raises
+    ------
+    ConfigError
+        A config file or a parameter is invalid (the message names the value).
+    """
+
+    def __init__(self, **node_options) -> None:
+        super().__init__(NODE_NAME, **node_options)
+        self.exit_code = 0
+        specs = dataclass_specs(
+            vt.ValveParams, vt.load_valve_params(), VALVE_DESCRIPTIONS, maxima=VALVE_MAXIMA
+        )
+        self._specs = {spec.name: spec for spec in specs}
+        self._valve_array = self._build(declare_parameters(self, specs))
+        self._pending: np.ndarray | None = None
+        self._state = vt.initial_valve_state(1)
+        self._last_step: int | None = None
+        self._last_message: ValveState | None = None
+        self.repeat_count = 0
+        self.reset_count = 0
+        self.stale_count = 0
+        self.invalid_command_count = 0
+        # compile the kernel now, not on the first command of the handshake
+        vt.update_valves(0, vt.initial_valve_state(1), vt.COMMAND_APPLY, 0.0, self._valve_array)
+
+        self._publisher = self.create_publisher(ValveState, 'abs/valve_state', 10)
+        self.create_subscription(ValveCommand, 'abs/valve_command', self._on_command, 10)
+        self.add_on_set_parameters_callback(self._check_parameters)
+
+    def _build(self, values: dict[str, ParameterValue]) -> np.ndarray:
+        valve_values = {name: values[name] for name in VALVE_DESCRIPTIONS}
+        return from_mapping(vt.ValveParams, valve_values, f'{NODE_NAME} parameters').as_array()
+
+    def _check_parameters(self, parameters: list[Parameter]) -> SetParametersResult:
+        current = {name: self.get_parameter(name).value for name in self._specs}
+        try:
+            self._pending = self._build({**current, **changed_values(parameters, self._specs)})
+        except ConfigError as error:
+            return refuse(str(error))
+        return accept()
+
+    def _on_command(self, command: ValveCommand) -> None:
+        kind = classify_step(command.step, self._last_step)
+        if kind == StepKind.REPEAT:
+            self.repeat_count += 1
+            self._publisher.publish(self._last_message)
+            return
+        if kind == StepKind.STALE:
+            self.stale_count += 1
+            return
+        if kind == StepKind.RESET:
+            self._reset()
+        code = command.command
+        if code not in COMMANDS:
+            self.invalid_command_count += 1
+            self.get_logger().error(
+                f'valve command {code} of step {command.step} is not APPLY ({vt.COMMAND_APPLY}), '
+                f'HOLD ({vt.COMMAND_HOLD}) or RELEASE ({vt.COMMAND_RELEASE}): acting as APPLY '
+                '(valves de-energised)'
+            )
+            code = vt.COMMAND_APPLY
+        hold_open, release_open = vt.update_valves(
+            0, self._state, code, stamp_seconds(command.header.stamp), self._valve_array
+        )
+        row = self._state[0]
+        self._last_message = ValveState(
+            header=Header(stamp=command.header.stamp, frame_id=command.header.frame_id),
+            step=command.step,
+            command=code,
+            hold_valve_open=bool(hold_open),
+            release_valve_open=bool(release_open),
+            hold_valve_last_switch=seconds_stamp(row[vt.V_HOLD_SWITCHED_S]),
+            release_valve_last_switch=seconds_stamp(row[vt.V_RELEASE_SWITCHED_S]),
+            switch_count=int(row[vt.V_SWITCH_COUNT]),
+            refused_switch_count=int(row[vt.V_REFUSED_COUNT]),
+        )
+        self._last_step = command.step
+        self._publisher.publish(self._last_message)
+
+    def _reset(self) -> None:
+        if self._pending is not None:
+            self._valve_array = self._pending
+            self._pending = None
+        self._state = vt.initial_valve_state(1)
+        self.reset_count += 1
+
+
+def main(args: list[str] | None = None) -> int:
+    """Run the valve_actuator node; returns its exit code (2 on bad input)."""
+    rclpy.init(args=args)
+    try:
+        node = ValveActuatorNode()
+        executor = make_executor()
+    except ConfigError as error:
+        return report_startup_error(NODE_NAME, error)
+    try:
+        spin(node, executor)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return node.exit_code
+
+
+if __name__ == '__main__':
+    sys.exit(main())

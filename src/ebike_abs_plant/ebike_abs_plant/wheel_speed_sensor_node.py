@@ -1,0 +1,194 @@
+"""ROS 2 node ``wheel_speed_sensor``: the wheel-speed sensor between the plant and the controller.
+
+Subscribes ``plant/state`` (ebike_abs_msgs/PlantState) and publishes ``wheel/speed``
+(ebike_abs_msgs/WheelSpeed), both with sensor-data QoS (names relative to the node's namespace).
+On each state it calls :func:`ebike_abs_plant.wheel_speed_sensor.sample_sensor` with the state's
+true ``wheel_speed_radps`` and ``wheel_angle_rad`` at the state's stamp, and publishes the
+measurement with the state's ``step`` and stamp and the raw tone-wheel fields
+(:func:`~ebike_abs_plant.wheel_speed_sensor.sensor_fields`).
+
+Idempotent for the lock-step handshake: a state with the same step as the last one processed (a
+retransmit of the best-effort state stream) is answered with the previous WheelSpeed again without
+touching the sensor state; a step going back to 0 (a new episode) resets the sensor; an older step
+is dropped. Parameter changes are validated at once and take effect at the next reset.
+
+Parameters: those of ``config/sensor.yaml`` (defaults from there) and ``seed`` (default: the
+``seed`` of ``config/simulation.yaml``).
+"""
+
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+import rclpy
+from rcl_interfaces.msg import SetParametersResult
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import qos_profile_sensor_data
+from std_msgs.msg import Header
+
+from ebike_abs_msgs.msg import PlantState, WheelSpeed
+from ebike_abs_plant.config import ConfigError, from_mapping
+from ebike_abs_plant.node_params import (
+    SEED_MAX,
+    ParameterSpec,
+    ParameterValue,
+    StepKind,
+    accept,
+    changed_values,
+    classify_step,
+    dataclass_specs,
+    declare_parameters,
+    make_executor,
+    refuse,
+    report_startup_error,
+    spin,
+    stamp_seconds,
+)
+from ebike_abs_plant.scenario import load_simulation_settings
+from ebike_abs_plant.wheel_speed_sensor import (
+    MODES,
+    SensorParams,
+    initial_sensor_state,
+    load_sensor_params,
+    sample_sensor,
+    sensor_fields,
+)
+
+NODE_NAME = 'wheel_speed_sensor'
+SENSOR_DESCRIPTIONS = {
+    'mode': 'ideal: the true wheel speed (+ optional noise); tone_wheel: speed from tooth-edge '
+    'timing, quantised and stale at low speed',
+    'sample_rate_hz': 'sample rate, Hz: one sample per plant state; the unit of latency_s',
+    'teeth_per_revolution': 'tone-wheel tooth count',
+    'edge_timer_resolution_s': 'tone wheel: tooth-edge timestamp resolution, s',
+    'edge_jitter_s': 'tone wheel: standard deviation of the tooth-edge timing noise, s',
+    'latency_s': 'output delay, s (rounded to whole sample periods)',
+    'speed_noise_radps': 'ideal mode: standard deviation of white speed noise, rad/s',
+}
+SENSOR_MAXIMA = {'sample_rate_hz': 1.0e6}
+
+
+class WheelSpeedSensorNode(Node):
+    """The ``wheel_speed_sensor`` node (see the module docstring).
+
+    Parameters
+    ----------
+    **node_options
+        Passed to :class:`rclpy.node.Node` (``context``, ``namespace``, ``parameter_overrides``...).
+
+    Raises
+    ------
+    ConfigError
+        A config file or a parameter is invalid (the message names the value).
+    """
+
+    def __init__(self, **node_options) -> None:
+        super().__init__(NODE_NAME, **node_options)
+        self.exit_code = 0
+        seed = load_simulation_settings().default_scenario.seed
+        specs = [
+            *dataclass_specs(
+                SensorParams,
+                load_sensor_params(),
+                SENSOR_DESCRIPTIONS,
+                maxima=SENSOR_MAXIMA,
+                choices={'mode': MODES},
+            ),
+            ParameterSpec('seed', seed, 'sensor-noise seed', 0, SEED_MAX),
+        ]
+        self._specs = {spec.name: spec for spec in specs}
+        self._sensor, self._sensor_array = self._build(declare_parameters(self, specs))
+        self._pending: tuple[SensorParams, np.ndarray] | None = None
+        self._state = initial_sensor_state(1)
+        self._last_step: int | None = None
+        self._last_message: WheelSpeed | None = None
+        self.repeat_count = 0
+        self.reset_count = 0
+        self.stale_count = 0
+        # compile the kernel now, not on the first sample of the handshake
+        sample_sensor(0, initial_sensor_state(1), 0.0, 0.0, 0.0, self._sensor_array)
+
+        self._publisher = self.create_publisher(WheelSpeed, 'wheel/speed', qos_profile_sensor_data)
+        self.create_subscription(PlantState, 'plant/state', self._on_state, qos_profile_sensor_data)
+        self.add_on_set_parameters_callback(self._check_parameters)
+
+    @property
+    def sensor(self) -> SensorParams:
+        """Sensor settings in use (changes apply from the next reset)."""
+        return self._sensor
+
+    def _build(self, values: dict[str, ParameterValue]) -> tuple[SensorParams, np.ndarray]:
+        sensor_values = {name: values[name] for name in SENSOR_DESCRIPTIONS}
+        sensor = from_mapping(SensorParams, sensor_values, f'{NODE_NAME} parameters')
+        return sensor, sensor.as_array(int(values['seed']))
+
+    def _check_parameters(self, parameters: list[Parameter]) -> SetParametersResult:
+        current = {name: self.get_parameter(name).value for name in self._specs}
+        try:
+            self._pending = self._build({**current, **changed_values(parameters, self._specs)})
+        except ConfigError as error:
+            return refuse(str(error))
+        return accept()
+
+    def _on_state(self, state: PlantState) -> None:
+        kind = classify_step(state.step, self._last_step)
+        if kind == StepKind.REPEAT:
+            self.repeat_count += 1
+            self._publisher.publish(self._last_message)
+            return
+        if kind == StepKind.STALE:
+            self.stale_count += 1
+            return
+        if kind == StepKind.RESET:
+            self._reset()
+        speed_radps, valid = sample_sensor(
+            0,
+            self._state,
+            state.wheel_speed_radps,
+            state.wheel_angle_rad,
+            stamp_seconds(state.header.stamp),
+            self._sensor_array,
+        )
+        tone_wheel = self._sensor.mode == 'tone_wheel'
+        self._last_message = WheelSpeed(
+            header=Header(stamp=state.header.stamp, frame_id=state.header.frame_id),
+            step=state.step,
+            wheel_speed_radps=float(speed_radps),
+            valid=bool(valid),
+            teeth_per_revolution=self._sensor.teeth_per_revolution if tone_wheel else 0,
+            **sensor_fields(self._state[0]),
+        )
+        self._last_step = state.step
+        self._publisher.publish(self._last_message)
+
+    def _reset(self) -> None:
+        if self._pending is not None:
+            self._sensor, self._sensor_array = self._pending
+            self._pending = None
+        self._state = initial_sensor_state(1)
+        self.reset_count += 1
+
+
+def main(args: list[str] | None = None) -> int:
+    """Run the wheel_speed_sensor node; returns its exit code (2 on bad input)."""
+    rclpy.init(args=args)
+    try:
+        node = WheelSpeedSensorNode()
+        executor = make_executor()
+    except ConfigError as error:
+        return report_startup_error(NODE_NAME, error)
+    try:
+        spin(node, executor)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return node.exit_code
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,291 @@
+"""Bike dynamics core (thesis chapter 2): loads, braking distance, lock-up, convergence, standstill.
+
+``brake()`` is the in-process reference loop of one episode, in the batch runner's order per period
+(sensor -> controller -> valve timing at t_k -> plant k -> k+1 with the lever at t_k); the graph
+test compares the node graph with it.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+from ebike_abs_plant import bike_dynamics as bd
+from ebike_abs_plant import valve_timing as vt
+from ebike_abs_plant.parameters import BikeParams, load_bike_params
+from ebike_abs_plant.road import RoadSettings, generate_profile, load_road_config
+from ebike_abs_plant.scenario import (
+    KMH_PER_MPS,
+    SimulationSettings,
+    lever_pressure_at,
+    load_simulation_settings,
+)
+from ebike_abs_plant.tyre import SURFACES, TyreCoefficients, load_tyre_table
+
+# a valve command pattern: (control period k, state row k) -> ValveCommand code
+Pattern = Callable[[int, np.ndarray], int]
+TRACE_NAMES = (
+    'time_s',
+    'speed_mps',
+    'wheel_speed_radps',
+    'relaxed_slip',
+    'pressure_bar',
+    'fz_n',
+    'fx_n',
+)
+
+
+@dataclass(frozen=True)
+class Models:
+    bike: BikeParams
+    tyres: dict[str, TyreCoefficients]
+    road: RoadSettings
+    road_psd_m3: dict[str, float]
+    simulation: SimulationSettings
+    valves: np.ndarray
+
+
+def load_models() -> Models:
+    road, psd = load_road_config()
+    return Models(
+        load_bike_params(),
+        load_tyre_table(),
+        road,
+        psd,
+        load_simulation_settings(),
+        vt.load_valve_params().as_array(),
+    )
+
+
+@dataclass(frozen=True)
+class BrakingRun:
+    distance_m: float  # position where the speed crossed the stop speed (interpolated)
+    final_position_m: float  # position of the first state at or below the stop speed
+    steps: int  # control periods advanced
+    stopped: bool
+    min_slip: float  # lowest relaxed slip
+    peak_fx_n: float  # largest |F_x|
+    trace: dict[str, np.ndarray]  # per state k: time_s, speed_mps, pressure_bar, fz_n, ...
+    commands: tuple[int, ...]  # valve command of each period
+
+
+def brake(
+    models: Models,
+    surface: str,
+    *,
+    road_class: str = 'flat',
+    seed: int = 0,
+    substeps: int | None = None,
+    initial_speed_kmh: float = 25.0,
+    stop_speed_kmh: float = 8.0,
+    lever_pressure_bar: float = 70.0,
+    lever_rise_time_s: float = 0.0,
+    max_duration_s: float = 20.0,
+    pattern: Pattern | None = None,
+) -> BrakingRun:
+    """One episode on the cores; ``pattern`` None is plain braking (APPLY, no ABS)."""
+    period = models.simulation.control_period_s
+    substeps = substeps or models.simulation.substeps(surface)
+    profile = generate_profile(road_class, seed, models.road, models.road_psd_m3)[None, :]
+    tyre = models.tyres[surface].as_array()[None, :]
+    params = models.bike.as_array()
+    state = bd.initial_state(
+        np.array([initial_speed_kmh / KMH_PER_MPS]), models.bike.vehicle.wheel_radius_m
+    )
+    outputs = np.zeros((1, bd.OUTPUT_COUNT))
+    bd.update_outputs(0, state, outputs, tyre, profile, models.road.spacing_m, params)
+    valves = vt.initial_valve_state(1)
+    stop_mps = stop_speed_kmh / KMH_PER_MPS
+    max_steps = math.ceil(max_duration_s / period - 1e-9)
+    rows = []
+    commands = []
+    row = state[0]
+
+    def sample(time_s: float) -> tuple[float, ...]:
+        values = (row[bd.S_SPEED], row[bd.S_WHEEL_SPEED], row[bd.S_RELAXED_SLIP])
+        return (time_s, *values, row[bd.S_PRESSURE], outputs[0, bd.O_FZ], outputs[0, bd.O_FX])
+
+    k = 0
+    distance = row[bd.S_POSITION]
+    stopped = False
+    while k < max_steps:
+        time_s = k * period
+        rows.append(sample(time_s))
+        command = vt.COMMAND_APPLY if pattern is None else pattern(k, row)
+        commands.append(command)
+        hold, release = vt.update_valves(0, valves, command, time_s, models.valves)
+        lever = lever_pressure_at(time_s, lever_pressure_bar, lever_rise_time_s)
+        previous_position, previous_speed = row[bd.S_POSITION], row[bd.S_SPEED]
+        bd.advance_episode(
+            0,
+            state,
+            outputs,
+            lever,
+            hold,
+            release,
+            tyre,
+            profile,
+            models.road.spacing_m,
+            params,
+            period,
+            substeps,
+        )
+        k += 1
+        distance = row[bd.S_POSITION]
+        if row[bd.S_SPEED] <= stop_mps:
+            fraction = (previous_speed - stop_mps) / max(previous_speed - row[bd.S_SPEED], 1e-12)
+            distance = previous_position + fraction * (row[bd.S_POSITION] - previous_position)
+            stopped = True
+            break
+    rows.append(sample(k * period))
+    trace = dict(zip(TRACE_NAMES, np.array(rows).T, strict=True))
+    return BrakingRun(
+        distance_m=float(distance),
+        final_position_m=float(row[bd.S_POSITION]),
+        steps=k,
+        stopped=stopped,
+        min_slip=float(trace['relaxed_slip'].min()),
+        peak_fx_n=float(np.max(np.abs(trace['fx_n']))),
+        trace=trace,
+        commands=tuple(commands),
+    )
+
+
+def near_peak_pattern(models: Models, surface: str) -> Pattern:
+    """Release below 0.6x the peak slip, apply above 0.3x (hold in between): keeps the wheel
+    near the friction peak within the valves' own timing limits."""
+    peak_slip = models.tyres[surface].peak()[0]
+    memory = {'command': vt.COMMAND_APPLY}
+
+    def pattern(step: int, row: np.ndarray) -> int:
+        slip = row[bd.S_RELAXED_SLIP]
+        if slip < 0.6 * peak_slip:
+            memory['command'] = vt.COMMAND_RELEASE
+        elif slip > 0.3 * peak_slip:
+            memory['command'] = vt.COMMAND_APPLY
+        return memory['command']
+
+    return pattern
+
+
+def replay(commands: tuple[int, ...]) -> Pattern:
+    """The recorded command sequence, open loop (the last command holds after its end)."""
+    return lambda step, row: commands[min(step, len(commands) - 1)]
+
+
+@pytest.fixture(scope='module')
+def models() -> Models:
+    return load_models()
+
+
+def test_static_front_load(models):
+    assert models.bike.static_front_load_n == pytest.approx(399.84, abs=1e-9)
+    run = brake(models, 'dry', lever_pressure_bar=0.0, max_duration_s=0.01)
+    assert run.trace['fz_n'][0] == pytest.approx(399.84, abs=1e-9)
+
+
+def test_brake_torque_at_70_bar(models):
+    # eq. 2.16: 1e5 mu pi B_a^2 R_m N_pads / 4 per bar
+    assert models.bike.brake.torque_per_bar_nm * 70.0 == pytest.approx(437.25, abs=0.01)
+
+
+def test_load_transfer_reaches_the_tyre_through_the_suspension(models):
+    # steady braking well below the friction limit: 30 bar on dry from 50 km/h
+    run = brake(models, 'dry', initial_speed_kmh=50.0, lever_pressure_bar=30.0, stop_speed_kmh=5.0)
+    trace, vehicle = run.trace, models.bike.vehicle
+    accel = np.gradient(trace['speed_mps'], trace['time_s'])
+    expected = vehicle.cog_height_m * vehicle.total_mass_kg * (-accel) / vehicle.wheelbase_m
+    transfer = trace['fz_n'] - models.bike.static_front_load_n
+    steady = (trace['time_s'] > 1.2) & (trace['time_s'] < trace['time_s'][-1] - 0.05)
+    assert steady.sum() > 500
+    assert expected[steady].min() > 300.0  # a real deceleration, ~5 m/s^2
+    np.testing.assert_allclose(transfer[steady], expected[steady], rtol=0.03)
+    # not added to F_z directly: right after the pressure starts building the tyre has not seen it
+    onset = np.searchsorted(trace['time_s'], 0.05)
+    assert transfer[onset] < 0.5 * expected[onset]
+
+
+def test_dry_stop_reproduces_the_thesis(models):
+    run = brake(models, 'dry')
+    assert run.stopped
+    assert run.distance_m == pytest.approx(3.94, rel=0.02)  # thesis table 3.3
+    assert run.peak_fx_n == pytest.approx(1200.0, rel=0.05)  # thesis section 3.3.1
+    assert run.min_slip > -0.2  # no lock-up on dry
+
+
+def test_free_rolling_keeps_speed(models):
+    run = brake(models, 'wet', lever_pressure_bar=0.0, max_duration_s=2.0)
+    assert not run.stopped and run.steps == 2000
+    speed = run.trace['speed_mps']
+    assert speed[-1] == pytest.approx(speed[0], rel=1e-3)
+    assert np.abs(run.trace['relaxed_slip']).max() < 1e-4
+    assert np.all(run.trace['pressure_bar'] == 0.0)
+
+
+@pytest.mark.parametrize('surface', SURFACES)
+def test_lock_up_without_abs(models, surface):
+    run = brake(models, surface)
+    assert run.stopped
+    if surface == 'dry':
+        assert run.min_slip > -0.9
+    else:
+        assert run.min_slip < -0.9, f'{surface}: the wheel should lock at 70 bar without ABS'
+
+
+def test_pressure_ramp(models):
+    run = brake(models, 'dry')
+    time_s, pressure = run.trace['time_s'], run.trace['pressure_bar']
+    rate = models.bike.brake.pressure_rate_barps
+    np.testing.assert_allclose(pressure, np.minimum(rate * time_s, 70.0), atol=1e-9)
+    reached = time_s[np.argmax(pressure >= 70.0 - 1e-9)]
+    assert reached == pytest.approx(70.0 / 110.0, abs=models.simulation.control_period_s)
+
+
+@pytest.mark.parametrize('surface', SURFACES)
+def test_step_halving_converges_without_abs(models, surface):
+    substeps = models.simulation.substeps(surface)
+    runs = [brake(models, surface, road_class='A', substeps=n) for n in (substeps, 2 * substeps)]
+    assert all(run.stopped for run in runs)
+    change = abs(runs[1].distance_m - runs[0].distance_m) / runs[1].distance_m
+    assert change < 1e-3, f'{surface}: {substeps} vs {2 * substeps} substeps differ {change:.3%}'
+
+
+@pytest.mark.parametrize('surface', SURFACES)
+def test_step_halving_converges_near_the_peak(models, surface):
+    # a feedback pattern moves its switching instants by whole periods as the step changes;
+    # replaying one recorded sequence measures the integration error alone
+    substeps = models.simulation.substeps(surface)
+    recorded = brake(
+        models, surface, road_class='A', substeps=4 * substeps,
+        pattern=near_peak_pattern(models, surface),
+    )  # fmt: skip
+    assert vt.COMMAND_RELEASE in recorded.commands
+    runs = [
+        brake(models, surface, road_class='A', substeps=n, pattern=replay(recorded.commands))
+        for n in (substeps, 2 * substeps)
+    ]
+    assert all(run.stopped and run.min_slip > -0.5 for run in runs)
+    change = abs(runs[1].distance_m - runs[0].distance_m) / runs[1].distance_m
+    assert change < 1e-3, f'{surface}: {substeps} vs {2 * substeps} substeps differ {change:.3%}'
+
+
+@pytest.mark.parametrize('surface', SURFACES)
+def test_near_peak_pattern_keeps_the_wheel_turning(models, surface):
+    run = brake(models, surface, road_class='A', pattern=near_peak_pattern(models, surface))
+    assert run.stopped and run.min_slip > -0.5
+    assert run.commands.count(vt.COMMAND_RELEASE) > 0
+
+
+@pytest.mark.parametrize('surface', SURFACES)
+def test_runs_to_rest_without_nan(models, surface):
+    run = brake(models, surface, road_class='A', stop_speed_kmh=0.0, max_duration_s=60.0)
+    assert run.stopped
+    for name, values in run.trace.items():
+        assert np.all(np.isfinite(values)), name
+    assert run.trace['speed_mps'][-1] == 0.0
+    assert np.all(run.trace['speed_mps'] >= 0.0)
+    assert np.all(run.trace['fz_n'] >= 0.0)

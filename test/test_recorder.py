@@ -7,26 +7,23 @@ import sys
 from contextlib import contextmanager
 
 import pytest
-
-pytest.importorskip('ebike_abs_msgs')
-
-from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
-from ebike_abs_msgs.msg import PlantState, ValveCommand  # noqa: E402
-from rclpy.parameter import Parameter  # noqa: E402
-from rclpy.qos import (  # noqa: E402
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.parameter import Parameter
+from rclpy.qos import (
     DurabilityPolicy,
     QoSProfile,
     ReliabilityPolicy,
     qos_profile_sensor_data,
 )
-from rosbags.highlevel import AnyReader  # noqa: E402
-from rosbags.interfaces import QosReliability  # noqa: E402
-from rosgraph_msgs.msg import Clock  # noqa: E402
-from std_msgs.msg import Bool, Float64, String  # noqa: E402
+from rosbags.highlevel import AnyReader
+from rosbags.interfaces import QosReliability
+from rosgraph_msgs.msg import Clock
+from std_msgs.msg import Bool, Float64, String
 
-from ebike_abs_tuner.bag_io import read_bag  # noqa: E402
-from ebike_abs_tuner.recorder_node import Recorder, default_output_path  # noqa: E402
-from ros_helpers import filled_message, spin_until, wait_for_match  # noqa: E402
+from ebike_abs_msgs.msg import PlantState, ValveCommand
+from ebike_abs_tuner.bag_io import read_bag
+from ebike_abs_tuner.recorder_node import Recorder, default_output_path
+from ros_helpers import filled_message, spin_until, wait_for_match
 
 START_TIMEOUT_S = 30.0  # a node process starts in 0.3-0.4 s; generous for VM stalls
 LATCHED = QoSProfile(
@@ -37,7 +34,7 @@ RECORDED = ['/plant/state', '/abs/valve_command', '/brake/lever_pressure', '/clo
 
 @contextmanager
 def recorder_process(*parameters: str):
-    """Run ``python -m ebike_abs_tuner.recorder_node`` with ``-p`` parameters; kill it at the end."""
+    """Run ``python -m ebike_abs_tuner.recorder_node -p ...``; kill it if still running after."""
     command = [sys.executable, '-m', 'ebike_abs_tuner.recorder_node', '--ros-args']
     for parameter in parameters:
         command += ['-p', parameter]
@@ -136,9 +133,11 @@ def test_signal_mid_run_leaves_a_readable_bag_with_everything_received(
             ros_executor.spin_once(timeout_sec=0.0)
         assert spin_until(
             ros_executor,
-            lambda: status.messages('/abs/valve_command') == 20
-            and status.messages('/plant/state') == 20
-            and status.messages('/brake/lever_pressure') == 1,
+            lambda: (
+                status.messages('/abs/valve_command') == 20
+                and status.messages('/plant/state') == 20
+                and status.messages('/brake/lever_pressure') == 1
+            ),
             START_TIMEOUT_S,
         ), f'recorder status: {status.values}'
         for k in range(20, 50):  # still publishing when the signal arrives
@@ -218,8 +217,10 @@ def test_sim_time_stamps_and_discovered_topic(tmp_path, ros_context, ros_executo
         text.publish(String(data='hello'))
         assert spin_until(
             ros_executor,
-            lambda: recorder.message_counts().get('/abs/valve_command') == 1
-            and recorder.message_counts().get('/custom/text') == 1,
+            lambda: (
+                recorder.message_counts().get('/abs/valve_command') == 1
+                and recorder.message_counts().get('/custom/text') == 1
+            ),
             10.0,
         ), recorder.message_counts()
     finally:
@@ -243,3 +244,28 @@ def test_default_output_path_is_timestamped_under_runs():
 
     path = default_output_path(datetime(2026, 1, 2, 3, 4, 5, tzinfo=UTC))
     assert str(path) == 'runs/20260102T030405Z/bag'
+
+
+def test_design_qos_applies_inside_an_episode_namespace(tmp_path, ros_context, ros_executor):
+    bag = tmp_path / 'bag'
+    recorder = Recorder(
+        context=ros_context,
+        namespace='/ep7',
+        parameter_overrides=[
+            Parameter('output_path', value=str(bag)),
+            Parameter('topics', value=['plant/state', 'abs/valve_command', 'clock']),
+        ],
+    )
+    # known types: subscribed at once, before any publisher exists
+    assert recorder.ready
+    assert set(recorder.matched_publisher_counts()) == {
+        '/ep7/plant/state',
+        '/ep7/abs/valve_command',
+        '/ep7/clock',
+    }
+    recorder.close()
+    recorder.destroy_node()
+    with AnyReader([bag]) as reader:
+        qos = {c.topic: c.ext.offered_qos_profiles[0] for c in reader.connections}
+    assert qos['/ep7/plant/state'].reliability == QosReliability.BEST_EFFORT
+    assert qos['/ep7/abs/valve_command'].reliability == QosReliability.RELIABLE

@@ -2,8 +2,10 @@
 
 Subscribes with ``raw=True`` (CDR bytes are written as they arrive, nothing is deserialised) using
 the QoS of DESIGN.md: sensor data (best effort) for ``/plant/state`` and ``/wheel/speed``, reliable
-for the valve topics, transient local depth 1 for ``/brake/lever_pressure``. Other topics are
-subscribed as soon as the ROS graph shows a publisher (type and a compatible QoS taken from it).
+for the valve topics, transient local depth 1 for ``/brake/lever_pressure``. Names count relative
+to the node's namespace, so an episode's ``/<ns>/plant/state`` is recorded like ``/plant/state``.
+Other topics are subscribed as soon as the ROS graph shows a publisher (type and a compatible
+QoS taken from it).
 
 Readiness: once every requested topic is subscribed, the node publishes ``True`` on the latched
 ``~/ready`` (std_msgs/Bool) and logs ``recorder ready``; :meth:`Recorder.matched_publisher_counts`
@@ -149,8 +151,9 @@ class Recorder(Node):
         self._ready_publisher.publish(Bool(data=False))
         self._status_publisher = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         for topic in self._wanted:
-            if topic in KNOWN_TYPES:
-                self._subscribe(topic, KNOWN_TYPES[topic], KNOWN_QOS[topic])
+            design_name = self._design_name(topic)
+            if design_name in KNOWN_TYPES:
+                self._subscribe(topic, KNOWN_TYPES[design_name], KNOWN_QOS[design_name])
         self.get_logger().info(f'recording {len(self._wanted)} topics to {path} ({storage})')
         self._poll_graph()
         steady = Clock(clock_type=ClockType.STEADY_TIME)
@@ -259,7 +262,8 @@ class Recorder(Node):
                 if self.count_publishers(topic) == 0:
                     continue  # only subscribers so far: wait for a publisher to take its QoS
                 msgtype = graph[topic][0]
-                self._subscribe(topic, msgtype, KNOWN_QOS.get(topic) or self._publisher_qos(topic))
+                qos = KNOWN_QOS.get(self._design_name(topic)) or self._publisher_qos(topic)
+                self._subscribe(topic, msgtype, qos)
         if not self._ready and all(t in self._recorded for t in self._wanted):
             self._ready = True
             self._ready_publisher.publish(Bool(data=True))
@@ -270,6 +274,13 @@ class Recorder(Node):
             if count != self._matched.get(topic, 0):
                 self.get_logger().info(f'{topic}: {count} publisher(s) matched')
         self._matched = matched
+
+    def _design_name(self, topic: str) -> str:
+        """Name of a resolved topic without the node's namespace (/ep/clock -> /clock)."""
+        namespace = self.get_namespace()
+        if namespace != '/' and topic.startswith(namespace + '/'):
+            return topic[len(namespace) :]
+        return topic
 
     def _publisher_qos(self, topic: str) -> tuple[bool, bool]:
         """(reliable, transient_local) compatible with every publisher of ``topic``."""

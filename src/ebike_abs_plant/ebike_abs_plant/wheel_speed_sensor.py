@@ -199,7 +199,8 @@ def sample_sensor(i, state, wheel_speed_radps, wheel_angle_rad, time_s, params):
     latency = int(params[WP_LATENCY_SAMPLES])
     if latency == 0:
         return speed, valid
-    slot = W_BUFFER + 2 * (int(sample_index) % (latency + 1))
+    # a ring of `latency` slots: the slot read now was written `latency` samples ago
+    slot = W_BUFFER + 2 * (int(sample_index) % latency)
     delayed_speed, delayed_valid = row[slot], row[slot + 1] > 0.5
     row[slot] = speed
     row[slot + 1] = 1.0 if valid else 0.0

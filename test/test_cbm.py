@@ -2,11 +2,12 @@
 
 import math
 
-import numba
 import numpy as np
 import pytest
 import yaml
 
+from ebike_abs_controller.acceleration_estimator import EstimatorParams
+from ebike_abs_controller.baselines import BaselineParams
 from ebike_abs_controller.cbm import (
     B_PHASE,
     B_RELEASE_COUNT,
@@ -39,6 +40,7 @@ from ebike_abs_controller.gain_table import (
     save_gain_table,
 )
 from ebike_abs_plant.config import ConfigError
+from ebike_abs_plant.jit import njit
 from ebike_abs_plant.valve_timing import COMMAND_APPLY, COMMAND_HOLD, COMMAND_RELEASE
 
 PERIOD_S = 1e-3
@@ -65,9 +67,6 @@ def cbm_params(**overrides):
 
 
 def controller(**overrides):
-    from ebike_abs_controller.acceleration_estimator import EstimatorParams
-    from ebike_abs_controller.baselines import BaselineParams
-
     return Controller(
         ControllerParams(
             'cbm',
@@ -332,7 +331,7 @@ def test_cbm_params_validation_names_the_bad_value():
 # --- controller dispatch, settings and gain table -----------------------------------------
 
 
-@numba.njit
+@njit
 def batch_loop(times, omega, params, state, commands):
     """The batch runner's pattern: one jitted loop over N episodes calling controller_step."""
     for k in range(times.size):

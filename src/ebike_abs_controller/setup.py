@@ -43,6 +43,9 @@ setup(
     license='Apache-2.0',
     extras_require={'test': ['pytest']},
     entry_points={
-        'console_scripts': [],
+        'console_scripts': [
+            'cbm = ebike_abs_controller.cbm_node:main',
+            'reference_controller = ebike_abs_controller.reference_controller_node:main',
+        ],
     },
 )

@@ -30,7 +30,6 @@ peak slip (``config/tyres.yaml``) into :class:`ControllerParams`.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -75,6 +74,7 @@ from ebike_abs_controller.gain_table import (
     check_fields,
     gains_for_surface,
     load_gain_table,
+    setting,
 )
 from ebike_abs_plant.config import ConfigError, config_path, from_mapping, load_yaml
 from ebike_abs_plant.jit import njit
@@ -132,19 +132,6 @@ class ControllerParams:
         return values
 
 
-def _setting(
-    default: Any,
-    minimum: float | None = None,
-    maximum: float | None = None,
-    strict_min: bool = False,
-) -> Any:
-    """A settings field with a default and the range metadata of ``ebike_abs_plant.config``."""
-    return dataclasses.field(
-        default=default,
-        metadata={'minimum': minimum, 'maximum': maximum, 'strict_min': strict_min},
-    )
-
-
 @dataclass(frozen=True)
 class ControllerSettings:
     """Flat controller settings: the ``cbm`` node's parameters and ``config/cbm.params.yaml``.
@@ -160,17 +147,17 @@ class ControllerSettings:
     k1_mps2: float | None = None
     k3_mps2: float | None = None
     release_delay_s: float | None = None
-    k2_per_s: float = _setting(2.5, 0.0, 1000.0, strict_min=True)
-    k5_mps2: float = _setting(5.0, -1000.0, 1000.0)
+    k2_per_s: float = setting(2.5, 0.0, 1000.0, strict_min=True)
+    k5_mps2: float = setting(5.0, -1000.0, 1000.0)
     p_boundary: str = 'P1'
     r_boundaries: tuple[str, ...] = ('R2', 'R3')
-    hold_time_s: float = _setting(0.0, 0.0, 10.0)
-    min_active_speed_mps: float = _setting(1.0, 0.0, 100.0)
-    evaluation_period_s: float = _setting(0.0, 0.0, 1.0)
+    hold_time_s: float = setting(0.0, 0.0, 10.0)
+    min_active_speed_mps: float = setting(1.0, 0.0, 100.0)
+    evaluation_period_s: float = setting(0.0, 0.0, 1.0)
     wheel_radius_m: float | None = None
-    estimator_window_samples: int = _setting(5, 3, MAX_WINDOW_SAMPLES)
-    reference_slip: float = _setting(THESIS_REFERENCE_SLIP, -1.0, 0.0)
-    oracle_band: float = _setting(0.01, 0.0, 0.5)
+    estimator_window_samples: int = setting(5, 3, MAX_WINDOW_SAMPLES)
+    reference_slip: float = setting(THESIS_REFERENCE_SLIP, -1.0, 0.0)
+    oracle_band: float = setting(0.01, 0.0, 0.5)
 
     def __post_init__(self) -> None:
         check_fields(self, 'controller settings')

@@ -24,8 +24,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from ebike_abs_controller.gain_table import check_fields
-from ebike_abs_plant.config import bounded
+from ebike_abs_controller.gain_table import check_fields, setting
 
 FAULT_NONE = 0
 FAULT_SENSOR_TIMEOUT = 1
@@ -43,14 +42,14 @@ class FaultSettings:
     Attributes
     ----------
     sensor_timeout_s : float
-        Longest tolerated time without a valid sample.
+        Longest tolerated time without a valid sample (default 50 ms: 50 samples at 1 kHz).
     recovery_samples : int
-        Consecutive valid samples that clear a fault; at least the estimator window, so the
-        acceleration estimate is complete again when control resumes.
+        Consecutive valid samples that clear a fault; at least the estimator window (default 5,
+        the default window), so the acceleration estimate is complete when control resumes.
     """
 
-    sensor_timeout_s: float = bounded(0.0, 60.0, strict_min=True)
-    recovery_samples: int = bounded(1, 100000)
+    sensor_timeout_s: float = setting(0.05, 0.0, 60.0, strict_min=True)
+    recovery_samples: int = setting(5, 1, 100000)
 
     def __post_init__(self) -> None:
         check_fields(self, 'fault monitor')

@@ -1,0 +1,517 @@
+"""ROS 2 node ``cbm``: the Conjugate Boundary Method ABS controller (thesis section 3.1.1).
+
+Topics (names relative to the node's namespace, except ``/diagnostics``):
+
+* subscribes ``wheel/speed`` (ebike_abs_msgs/WheelSpeed, sensor-data QoS);
+* publishes ``abs/valve_command`` (ebike_abs_msgs/ValveCommand, reliable, depth 10) for *every*
+  sample, with the sample's ``header`` (stamp, frame) and ``step``: the plant's lock-step
+  handshake matches commands to samples by them;
+* publishes ``abs/status`` (ebike_abs_msgs/AbsStatus) and ``/diagnostics``
+  (diagnostic_msgs/DiagnosticArray) at ``status_rate_hz``, and at once when a fault is raised or
+  cleared.
+
+Each sample goes through :class:`~ebike_abs_controller.fault_monitor.FaultMonitor` and then
+:class:`~ebike_abs_controller.controller.Controller` (the same compiled kernel as the batch runner).
+Fail-safe: a NaN, infinite or negative speed, a non-finite or out-of-order stamp, or no valid
+sample for ``sensor_timeout_s`` (checked by a timer on the node's clock, so with
+``use_sim_time`` the timeout is in simulated time) raises a fault: the node commands APPLY (plain
+rider braking), reports the fault with its reason on ``abs/status`` (phase FAULT) and
+``/diagnostics`` (level ERROR), counts rejected samples and restarts the controller; the fault
+clears after ``fault_recovery_samples`` valid samples. On a timeout it also publishes one APPLY
+command at once, stamped now and carrying the last answered step (a lock-step peer sees a
+retransmission; a modulator driver acting on the newest command de-energises its valves).
+
+Lock-step stream (as the plant nodes): a sample with the step just answered is answered again
+with the same command, touching nothing; a step going back to 0 (a new episode) resets the
+controller and the fault monitor (the rejected-sample count is kept).
+
+Parameters: :class:`~ebike_abs_controller.controller.ControllerSettings` (defaults and ranges from
+there, the gains from the ``surface`` entry of the gain table unless ``k1_mps2``, ``k3_mps2`` or
+``release_delay_s`` are set), ``sensor_timeout_s``, ``fault_recovery_samples`` and (read-only)
+``status_rate_hz``; see ``config/cbm.params.yaml``. An out-of-range value fails at declaration
+(the node does not start, exit code 2); a run-time change is validated as a whole and refused
+with the reason when the resulting controller would be invalid.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import re
+import sys
+from collections.abc import Mapping
+from typing import Any
+
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rcl_interfaces.msg import ParameterDescriptor, ParameterType, SetParametersResult
+from rclpy.exceptions import (
+    InvalidParameterTypeException,
+    InvalidParameterValueException,
+    ParameterUninitializedException,
+)
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import qos_profile_sensor_data
+from std_msgs.msg import Header
+
+from ebike_abs_controller.cbm import P_BOUNDARIES, PHASE_FAULT, PHASE_NAMES, R_BOUNDARIES, CbmParams
+from ebike_abs_controller.controller import (
+    GAIN_NAMES,
+    Controller,
+    ControllerParams,
+    ControllerSettings,
+)
+from ebike_abs_controller.fault_monitor import FAULT_NAMES, FaultMonitor, FaultSettings
+from ebike_abs_msgs.msg import AbsStatus, ValveCommand, WheelSpeed
+from ebike_abs_plant.config import ConfigError, from_mapping
+from ebike_abs_plant.node_params import (
+    ParameterError,
+    ParameterSpec,
+    StepKind,
+    accept,
+    classify_step,
+    declare_parameters,
+    make_executor,
+    refuse,
+    report_startup_error,
+    spin,
+    stamp_seconds,
+)
+from ebike_abs_plant.parameters import load_bike_params
+from ebike_abs_plant.valve_timing import COMMAND_APPLY, COMMAND_NAMES
+
+NODE_NAME = 'cbm'
+STATUS_RATE_MAX_HZ = 1000.0
+WATCHDOG_CHECKS_PER_TIMEOUT = 4  # the timeout is detected within 1.25 sensor_timeout_s
+
+DESCRIPTIONS = {
+    'surface': 'gain-table entry (and tyre, for the oracle) in use, e.g. dry, wet, snow, ice',
+    'gain_table_file': "CBM gain table YAML ('' = installed config/cbm_gains.yaml)",
+    'tyre_table_file': "tyre coefficient YAML ('' = installed config/tyres.yaml)",
+    'k1_mps2': 'P1/P3 threshold -omega_dot R > k1, m/s^2 (unset: from the gain table)',
+    'k3_mps2': 'R3 threshold omega_dot R > k3, m/s^2 (unset: from the gain table)',
+    'release_delay_s': 'R2 fixed delay after a release starts, s (unset: from the gain table)',
+    'k2_per_s': 'P2/P3 threshold -omega_dot / omega > k2, 1/s',
+    'k5_mps2': 'R5 bound omega_dot R < k5 (with omega_ddot < 0), m/s^2',
+    'p_boundary': 'prediction boundary of table 3.1',
+    'r_boundaries': 'reselection boundaries of table 3.1; a release ends when any holds',
+    'hold_time_s': 'HOLD after a release before APPLY, s (0: straight to APPLY)',
+    'min_active_speed_mps': 'below this wheel speed omega R the CBM is passive (APPLY), m/s',
+    'evaluation_period_s': 'boundaries evaluated at most this often, s (0: every sample)',
+    'wheel_radius_m': 'wheel radius R, m (default: config/bike.yaml)',
+    'estimator_window_samples': 'least-squares window M of the acceleration estimate, samples',
+    'reference_slip': 'bang-bang reference slip sigma_r (eq. 2.17)',
+    'oracle_band': 'oracle HOLD band half-width around the peak slip',
+    'sensor_timeout_s': 'fault when no valid wheel-speed sample came for this long, s',
+    'fault_recovery_samples': 'consecutive valid samples that clear a fault',
+    'status_rate_hz': 'rate of abs/status and /diagnostics, Hz (read-only)',
+}
+CBM_SETTINGS = (
+    'surface',
+    'gain_table_file',
+    *GAIN_NAMES,
+    'k2_per_s',
+    'k5_mps2',
+    'p_boundary',
+    'r_boundaries',
+    'hold_time_s',
+    'min_active_speed_mps',
+    'evaluation_period_s',
+    'wheel_radius_m',
+    'estimator_window_samples',
+)
+# node parameter -> FaultSettings field
+FAULT_PARAMETERS = {
+    'sensor_timeout_s': 'sensor_timeout_s',
+    'fault_recovery_samples': 'recovery_samples',
+}
+CHOICES = {'p_boundary': P_BOUNDARIES}
+
+
+def _bounds(cls: type, field_name: str) -> tuple[float | None, float | None]:
+    """(minimum, maximum) metadata of ``cls.field_name``."""
+    metadata = {field.name: field.metadata for field in dataclasses.fields(cls)}[field_name]
+    return metadata.get('minimum'), metadata.get('maximum')
+
+
+def _ranged_descriptor(name: str, bounds: tuple[float | None, float | None]) -> ParameterDescriptor:
+    """A DOUBLE descriptor with the range ``bounds``, via the plant's ParameterSpec."""
+    return ParameterSpec(name, 0.0, DESCRIPTIONS[name], *bounds).descriptor()
+
+
+class AbsControllerNode(Node):
+    """Common machinery of the ``cbm`` and ``reference_controller`` nodes.
+
+    Declares the parameters, runs samples through the fault monitor and the controller, answers
+    every sample with a ValveCommand and publishes status and diagnostics.
+
+    Parameters
+    ----------
+    node_name : str
+        Node name.
+    settings : tuple of str
+        Fields of :class:`ControllerSettings` declared as parameters.
+    extra_specs : list of ParameterSpec
+        Further scalar parameters of the subclass.
+    **node_options
+        Passed to :class:`rclpy.node.Node` (``context``, ``namespace``, ``parameter_overrides``...).
+
+    Raises
+    ------
+    ConfigError
+        A parameter or a config file is invalid (the message names the value).
+    """
+
+    def __init__(
+        self,
+        node_name: str,
+        settings: tuple[str, ...],
+        extra_specs: list[ParameterSpec],
+        **node_options: Any,
+    ) -> None:
+        super().__init__(node_name, **node_options)
+        self._settings_names = settings
+        self._extra_names = tuple(spec.name for spec in extra_specs)
+        self._specs = {spec.name: spec for spec in self._scalar_specs(settings) + extra_specs}
+        declare_parameters(self, self._specs.values())
+        self._declare_special(settings)
+        status_rate_hz = self._declare_status_rate()
+        params, fault_settings = self._build(self._values())
+        self._controller = Controller(params)
+        self._monitor = FaultMonitor(fault_settings)
+        self._pending: tuple[ControllerParams, FaultSettings] | None = None
+        self._last_step: int | None = None
+        self._last_command: ValveCommand | None = None
+        self._last_speed_radps = math.nan
+        self._last_fault_code = self._monitor.fault_code
+        self._controller.step(0.0, 0.0, False)  # compile the kernel before the first sample
+        self._controller.reset()
+
+        self._command_publisher = self.create_publisher(ValveCommand, 'abs/valve_command', 10)
+        self._status_publisher = self.create_publisher(AbsStatus, 'abs/status', 10)
+        self._diagnostics_publisher = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
+        self.create_timer(1.0 / status_rate_hz, self._publish_status)
+        self._watchdog = self.create_timer(self._watchdog_period_s(), self._check_timeout)
+        self.add_on_set_parameters_callback(self._check_parameters)
+        self.add_post_set_parameters_callback(self._apply_parameters)
+
+    # --- parameters -------------------------------------------------------------------------
+
+    @staticmethod
+    def _scalar_specs(settings: tuple[str, ...]) -> list[ParameterSpec]:
+        defaults = ControllerSettings()
+        fault_defaults = FaultSettings()
+        specs = []
+        for name in settings:
+            if name in GAIN_NAMES or name == 'r_boundaries':
+                continue  # declared by _declare_special
+            default = getattr(defaults, name)
+            if name == 'wheel_radius_m':
+                default = load_bike_params().vehicle.wheel_radius_m
+                bounds = _bounds(CbmParams, name)
+            elif isinstance(default, str):
+                bounds = (None, None)
+            else:
+                bounds = _bounds(ControllerSettings, name)
+            specs.append(
+                ParameterSpec(name, default, DESCRIPTIONS[name], *bounds, CHOICES.get(name, ()))
+            )
+        for name, field_name in FAULT_PARAMETERS.items():
+            specs.append(
+                ParameterSpec(
+                    name,
+                    getattr(fault_defaults, field_name),
+                    DESCRIPTIONS[name],
+                    *_bounds(FaultSettings, field_name),
+                )
+            )
+        return specs
+
+    def _declare_special(self, settings: tuple[str, ...]) -> None:
+        """Declare the optional gains (statically typed, unset) and the R-boundary list."""
+        for name in GAIN_NAMES:
+            if name in settings:
+                self._declare_checked(
+                    name, Parameter.Type.DOUBLE, _ranged_descriptor(name, _bounds(CbmParams, name))
+                )
+        if 'r_boundaries' in settings:
+            descriptor = ParameterDescriptor(
+                name='r_boundaries',
+                type=ParameterType.PARAMETER_STRING_ARRAY,
+                description=f'{DESCRIPTIONS["r_boundaries"]} (any of: {", ".join(R_BOUNDARIES)})',
+            )
+            self._declare_checked(
+                'r_boundaries', list(ControllerSettings().r_boundaries), descriptor
+            )
+
+    def _declare_status_rate(self) -> float:
+        descriptor = ParameterSpec(
+            'status_rate_hz', 50.0, DESCRIPTIONS['status_rate_hz'], 0.1, STATUS_RATE_MAX_HZ
+        ).descriptor()
+        descriptor.read_only = True
+        return float(self._declare_checked('status_rate_hz', 50.0, descriptor).value)
+
+    def _declare_checked(self, name: str, value: Any, descriptor: ParameterDescriptor) -> Parameter:
+        """Declare one parameter; a refused override is a ParameterError naming the value."""
+        try:
+            return self.declare_parameter(name, value, descriptor)
+        except InvalidParameterTypeException as error:
+            reason = str(error).removesuffix(f': {name}')
+            hint = (
+                ' (write it with a decimal point, e.g. 25.0)'
+                if descriptor.type == ParameterType.PARAMETER_DOUBLE
+                else ''
+            )
+            raise ParameterError(f'parameter {name}: {reason}{hint}') from None
+        except InvalidParameterValueException as error:
+            given = re.search(r'value: (\S+)$', str(error).removesuffix(f': {name}'))
+            ranges = descriptor.floating_point_range
+            limits = f' [{ranges[0].from_value}, {ranges[0].to_value}]' if ranges else ''
+            raise ParameterError(
+                f'parameter {name} = {given.group(1) if given else "?"} is out of its '
+                f'range{limits} ({descriptor.description})'
+            ) from None
+
+    def _values(self) -> dict[str, Any]:
+        """Current values of the declared parameters (unset gains as None)."""
+        values: dict[str, Any] = {}
+        for name in (*self._settings_names, *FAULT_PARAMETERS, *self._extra_names):
+            try:
+                values[name] = self.get_parameter(name).value
+            except ParameterUninitializedException:
+                values[name] = None
+        return values
+
+    def _controller_kind(self, values: Mapping[str, Any]) -> str:
+        """Controller kind (of :data:`ebike_abs_controller.controller.KINDS`) to run."""
+        return 'cbm'
+
+    def _build(self, values: Mapping[str, Any]) -> tuple[ControllerParams, FaultSettings]:
+        """Controller and fault settings from parameter values; ConfigError if invalid."""
+        where = f'{self.get_name()} parameters'
+        for name, spec in self._specs.items():
+            spec.check(values[name])
+        settings = {name: values[name] for name in self._settings_names}
+        if 'r_boundaries' in settings:
+            settings['r_boundaries'] = list(settings['r_boundaries'])
+        controller_settings = from_mapping(ControllerSettings, settings, where)
+        params = controller_settings.controller_params(self._controller_kind(values))
+        fault = from_mapping(
+            FaultSettings,
+            {field: values[name] for name, field in FAULT_PARAMETERS.items()},
+            where,
+        )
+        return params, fault
+
+    def _check_parameters(self, parameters: list[Parameter]) -> SetParametersResult:
+        values = self._values()
+        for parameter in parameters:
+            if parameter.name in values:
+                values[parameter.name] = parameter.value
+        try:
+            self._pending = self._build(values)
+        except ConfigError as error:
+            return refuse(str(error))
+        return accept()
+
+    def _apply_parameters(self, parameters: list[Parameter]) -> None:
+        if self._pending is None:
+            return
+        params, fault_settings = self._pending
+        self._pending = None
+        self._controller.set_params(params)
+        timeout_changed = fault_settings.sensor_timeout_s != self._monitor.settings.sensor_timeout_s
+        self._monitor.settings = fault_settings
+        if timeout_changed:
+            self.destroy_timer(self._watchdog)
+            self._watchdog = self.create_timer(self._watchdog_period_s(), self._check_timeout)
+        self.get_logger().info(
+            'parameters changed: ' + ', '.join(f'{p.name}={p.value!r}' for p in parameters)
+        )
+
+    def _watchdog_period_s(self) -> float:
+        return self._monitor.settings.sensor_timeout_s / WATCHDOG_CHECKS_PER_TIMEOUT
+
+    # --- samples ----------------------------------------------------------------------------
+
+    def _now_s(self) -> float:
+        return self.get_clock().now().nanoseconds * 1e-9
+
+    def _answer(
+        self, header: Header, step: int, omega_radps: float, valid: bool, true_slip: float
+    ) -> None:
+        """Answer one sample with a ValveCommand (see the module docstring)."""
+        kind = classify_step(step, self._last_step)
+        if kind == StepKind.REPEAT:
+            self._command_publisher.publish(self._last_command)
+            return
+        if kind == StepKind.RESET:
+            self._controller.reset()
+            self._monitor.reset()
+        if kind != StepKind.STALE:
+            self._last_step = step
+        stamp_s = stamp_seconds(header.stamp)
+        if self._monitor.check_sample(stamp_s, omega_radps, valid, self._now_s()):
+            self._controller.step(stamp_s, omega_radps, valid, true_slip)
+            if valid:
+                self._last_speed_radps = omega_radps
+        else:
+            self._controller.reset()
+        command = COMMAND_APPLY if self._monitor.faulted else self._controller.command
+        self._last_command = ValveCommand(header=header, step=step, command=command)
+        self._command_publisher.publish(self._last_command)
+        self._report_fault_change()
+
+    def _check_timeout(self) -> None:
+        if not self._monitor.check_timeout(self._now_s()):
+            return
+        self._controller.reset()
+        if self._last_command is not None:
+            self._last_command = ValveCommand(
+                header=Header(
+                    stamp=self.get_clock().now().to_msg(),
+                    frame_id=self._last_command.header.frame_id,
+                ),
+                step=self._last_command.step,
+                command=COMMAND_APPLY,
+            )
+            self._command_publisher.publish(self._last_command)
+        self._report_fault_change()
+
+    def _report_fault_change(self) -> None:
+        code = self._monitor.fault_code
+        if code == self._last_fault_code:
+            return
+        self._last_fault_code = code
+        if self._monitor.faulted:
+            self.get_logger().error(
+                f'fault {FAULT_NAMES[code]}: {self._monitor.fault_text}; commanding APPLY'
+            )
+        else:
+            self.get_logger().info('wheel-speed stream valid again: control resumed')
+        self._publish_status()
+
+    # --- status -----------------------------------------------------------------------------
+
+    @property
+    def controller(self) -> Controller:
+        """The controller core in use (read-only use: estimates, phase, release count)."""
+        return self._controller
+
+    @property
+    def fault_monitor(self) -> FaultMonitor:
+        """The fail-safe supervision in use (read-only use: fault, rejected count)."""
+        return self._monitor
+
+    @property
+    def phase(self) -> int:
+        """AbsStatus phase: FAULT while a fault is active, else the controller's."""
+        return PHASE_FAULT if self._monitor.faulted else self._controller.phase
+
+    def _status(self) -> AbsStatus:
+        controller, monitor = self._controller, self._monitor
+        return AbsStatus(
+            header=Header(stamp=self.get_clock().now().to_msg()),
+            phase=self.phase,
+            fault_code=monitor.fault_code,
+            fault_text=monitor.fault_text,
+            surface=str(self.get_parameter('surface').value),
+            wheel_speed_radps=self._last_speed_radps,
+            wheel_deceleration_mps2=controller.wheel_deceleration_mps2,
+            wheel_jerk_radps3=controller.omega_ddot_radps3,
+            release_count=controller.release_count,
+            rejected_sample_count=monitor.rejected_count,
+            last_command=(
+                self._last_command.command if self._last_command is not None else COMMAND_APPLY
+            ),
+        )
+
+    def _diagnostics(self, status: AbsStatus) -> DiagnosticArray:
+        if self._monitor.faulted:
+            level, message = DiagnosticStatus.ERROR, f'fail-safe APPLY: {status.fault_text}'
+        elif self._last_step is None:
+            level, message = DiagnosticStatus.WARN, 'no wheel-speed sample received yet'
+        else:
+            level, message = DiagnosticStatus.OK, f'phase {PHASE_NAMES[status.phase]}'
+        values = {
+            'controller': self._controller.params.kind,
+            'phase': PHASE_NAMES[status.phase],
+            'fault': FAULT_NAMES[status.fault_code],
+            'surface': status.surface,
+            'wheel_speed_radps': f'{status.wheel_speed_radps:.4f}',
+            'wheel_deceleration_mps2': f'{status.wheel_deceleration_mps2:.3f}',
+            'release_count': str(status.release_count),
+            'rejected_sample_count': str(status.rejected_sample_count),
+            'last_command': COMMAND_NAMES[status.last_command],
+            'last_step': str(self._last_step),
+        }
+        return DiagnosticArray(
+            header=status.header,
+            status=[
+                DiagnosticStatus(
+                    level=level,
+                    name=f'{self.get_name()}: ABS controller',
+                    message=message,
+                    hardware_id='front_wheel',
+                    values=[KeyValue(key=k, value=v) for k, v in values.items()],
+                )
+            ],
+        )
+
+    def _publish_status(self) -> None:
+        status = self._status()
+        self._status_publisher.publish(status)
+        self._diagnostics_publisher.publish(self._diagnostics(status))
+
+
+class CbmNode(AbsControllerNode):
+    """The ``cbm`` node (see the module docstring).
+
+    Parameters
+    ----------
+    **node_options
+        Passed to :class:`rclpy.node.Node` (``context``, ``namespace``, ``parameter_overrides``...).
+
+    Raises
+    ------
+    ConfigError
+        A parameter or a config file is invalid (the message names the value).
+    """
+
+    def __init__(self, **node_options: Any) -> None:
+        super().__init__(NODE_NAME, CBM_SETTINGS, [], **node_options)
+        self.create_subscription(
+            WheelSpeed, 'wheel/speed', self._on_wheel_speed, qos_profile_sensor_data
+        )
+
+    def _on_wheel_speed(self, sample: WheelSpeed) -> None:
+        self._answer(sample.header, sample.step, sample.wheel_speed_radps, sample.valid, math.nan)
+
+
+def run(node_factory: Any, node_name: str, args: list[str] | None = None) -> int:
+    """Init rclpy, build and spin a node until shutdown (ros2/demos pattern); the exit code."""
+    rclpy.init(args=args)
+    try:
+        node = node_factory()
+        executor = make_executor()
+    except ConfigError as error:
+        return report_startup_error(node_name, error)
+    try:
+        spin(node, executor)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+def main(args: list[str] | None = None) -> int:
+    """Run the ``cbm`` node; returns its exit code (2 on bad parameters)."""
+    return run(CbmNode, NODE_NAME, args)
+
+
+if __name__ == '__main__':
+    sys.exit(main())

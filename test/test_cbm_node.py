@@ -1,0 +1,362 @@
+"""In-process tests of the ``cbm`` and ``reference_controller`` nodes (real rclpy, no launch)."""
+
+import math
+
+import numpy as np
+import pytest
+from builtin_interfaces.msg import Time
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from rclpy.parameter import Parameter
+from rclpy.qos import qos_profile_sensor_data
+from rosgraph_msgs.msg import Clock
+
+from ebike_abs_controller.cbm_node import CbmNode, main
+from ebike_abs_controller.controller import Controller, ControllerSettings
+from ebike_abs_controller.reference_controller_node import ReferenceControllerNode
+from ebike_abs_msgs.msg import AbsStatus, PlantState, ValveCommand, WheelSpeed
+from ebike_abs_plant.config import ConfigError
+from ebike_abs_plant.node_params import seconds_stamp
+from ros_helpers import spin_until, wait_for_match
+
+PERIOD_S = 1e-3
+RADIUS_M = 0.3517
+REPLY_TIMEOUT_S = 5.0
+
+
+class Peer:
+    """The test's side of the graph: publishes samples, records what the node publishes."""
+
+    def __init__(self, make_node, executor, node, sample_type=WheelSpeed, topic='wheel/speed'):
+        self.executor = executor
+        self.node = node
+        self.peer = make_node('controller_test_peer')
+        self.sample_type = sample_type
+        self.publisher = self.peer.create_publisher(sample_type, topic, qos_profile_sensor_data)
+        self.commands: list[ValveCommand] = []
+        self.statuses: list[AbsStatus] = []
+        self.diagnostics: list[DiagnosticArray] = []
+        command_sub = self.peer.create_subscription(
+            ValveCommand, 'abs/valve_command', self.commands.append, 10
+        )
+        self.peer.create_subscription(AbsStatus, 'abs/status', self.statuses.append, 10)
+        self.peer.create_subscription(DiagnosticArray, '/diagnostics', self.diagnostics.append, 10)
+        executor.add_node(node)
+        assert wait_for_match(executor, self.publisher)
+        assert spin_until(executor, lambda: command_sub.get_publisher_count() > 0, 10.0)
+
+    def send(self, step, time_s, value, valid=True, stamp=None, **fields):
+        """Publish one sample and wait for the command answering it (resent if lost)."""
+        if self.sample_type is WheelSpeed:
+            sample = WheelSpeed(step=step, wheel_speed_radps=value, valid=valid)
+        else:
+            sample = PlantState(step=step, wheel_speed_radps=19.0, relaxed_slip=value, **fields)
+        sample.header.stamp = stamp if stamp is not None else seconds_stamp(time_s)
+        sample.header.frame_id = 'front_wheel'
+
+        def answered():
+            return any(
+                c.step == step and c.header.stamp == sample.header.stamp
+                for c in self.commands[count:]
+            )
+
+        count = len(self.commands)
+        for _ in range(3):  # best-effort samples may be lost; a resend is answered again
+            self.publisher.publish(sample)
+            if spin_until(self.executor, answered, REPLY_TIMEOUT_S / 3):
+                break
+        assert answered(), f'no valve command for step {step}'
+        command = next(c for c in self.commands[count:] if c.step == step)
+        assert command.header.frame_id == 'front_wheel'
+        return command
+
+    def wait_status(self, predicate, timeout_s=REPLY_TIMEOUT_S, since=0):
+        """Spin until a status (the ``since``-th or later) satisfies ``predicate``; return it."""
+        assert spin_until(
+            self.executor, lambda: any(predicate(s) for s in self.statuses[since:]), timeout_s
+        ), f'no matching status; last: {self.statuses[-1:]}'
+        return next(s for s in reversed(self.statuses[since:]) if predicate(s))
+
+    def wait_diagnostic(self, level, timeout_s=REPLY_TIMEOUT_S):
+        """Spin until a /diagnostics status of ``level`` from the node arrived; return it."""
+
+        def matching():
+            return [
+                status
+                for array in self.diagnostics
+                for status in array.status
+                if status.level == level and status.name.startswith(self.node.get_name())
+            ]
+
+        assert spin_until(self.executor, lambda: bool(matching()), timeout_s)
+        return matching()[-1]
+
+
+@pytest.fixture
+def cbm_peer(ros_context, ros_executor, make_node):
+    """Factory of a controller node (parameter overrides as keywords) and its Peer."""
+    nodes = []
+
+    def factory(node_class=CbmNode, sample_type=WheelSpeed, topic='wheel/speed', **parameters):
+        # wall-clock stalls of these VMs must not time the sensor out, except where tested
+        parameters.setdefault('sensor_timeout_s', 30.0)
+        node = node_class(
+            context=ros_context,
+            parameter_overrides=[
+                Parameter(name, value=value) for name, value in parameters.items()
+            ],
+        )
+        nodes.append(node)
+        return Peer(make_node, ros_executor, node, sample_type, topic)
+
+    yield factory
+    for node in nodes:
+        ros_executor.remove_node(node)
+        node.destroy_node()
+
+
+def decelerating_trace(count, decel_mps2=25.0, speed_mps=6.9):
+    """Wheel speeds [rad/s] every ms of a wheel decelerating at ``decel_mps2``."""
+    return (speed_mps - decel_mps2 * PERIOD_S * np.arange(count)) / RADIUS_M
+
+
+def test_every_sample_is_answered_like_the_core_controller(cbm_peer):
+    peer = cbm_peer(surface='snow')  # k1 = k3 = 30.43 m/s^2, R2 delay 27 ms
+    omega = decelerating_trace(80, decel_mps2=35.0)
+    core = Controller(ControllerSettings(surface='snow').controller_params('cbm'))
+    expected = [core.step(k * PERIOD_S, w) for k, w in enumerate(omega)]
+    got = [peer.send(k, k * PERIOD_S, w).command for k, w in enumerate(omega)]
+    assert got == expected
+    assert ValveCommand.RELEASE in got and got[0] == ValveCommand.APPLY
+    # the first status after the last sample
+    status = peer.wait_status(lambda s: s.wheel_speed_radps == omega[-1])
+    assert status.release_count == core.release_count > 1
+    assert status.surface == 'snow' and status.fault_code == AbsStatus.FAULT_NONE
+    assert status.phase == core.phase and status.last_command == expected[-1]
+    assert status.wheel_deceleration_mps2 == pytest.approx(35.0, rel=1e-6)
+    assert status.rejected_sample_count == 0
+    diagnostic = peer.wait_diagnostic(DiagnosticStatus.OK)
+    values = {kv.key: kv.value for kv in diagnostic.values}
+    assert values['controller'] == 'cbm' and values['surface'] == 'snow'
+
+
+def test_repeated_step_is_answered_again_and_step_zero_resets(cbm_peer):
+    peer = cbm_peer(surface='wet', r_boundaries=['R2'], release_delay_s=0.05)
+    omega = decelerating_trace(10)
+    for k in range(10):
+        peer.send(k, k * PERIOD_S, omega[k])
+    last = peer.commands[-1]
+    assert last.command == ValveCommand.RELEASE
+    again = peer.send(9, 9 * PERIOD_S, 1.0)  # a retransmission of step 9: same answer
+    assert again.command == last.command
+    peer.send(10, 10 * PERIOD_S, omega[9] - 0.07)
+    assert peer.node.controller.release_count == 1
+    # a new episode starts at step 0 again, with earlier stamps: reset, no fault
+    assert peer.send(0, 0.0, 19.0).command == ValveCommand.APPLY
+    assert peer.node.controller.release_count == 0 and not peer.node.fault_monitor.faulted
+
+
+@pytest.mark.parametrize(
+    ('bad', 'code', 'reason'),
+    [
+        (math.nan, AbsStatus.FAULT_INVALID_SAMPLE, 'wheel speed nan rad/s'),
+        (math.inf, AbsStatus.FAULT_INVALID_SAMPLE, 'wheel speed inf rad/s'),
+        (-3.0, AbsStatus.FAULT_INVALID_SAMPLE, 'wheel speed -3.0 rad/s'),
+        ('out_of_order', AbsStatus.FAULT_OUT_OF_ORDER, 'not later than the previous one'),
+    ],
+)
+def test_invalid_sample_gives_apply_and_a_fault_until_valid_samples_resume(
+    cbm_peer, bad, code, reason
+):
+    peer = cbm_peer(
+        surface='wet', r_boundaries=['R2'], release_delay_s=0.05, fault_recovery_samples=3
+    )
+    omega = decelerating_trace(40)
+    for k in range(8):
+        peer.send(k, k * PERIOD_S, omega[k])
+    assert peer.commands[-1].command == ValveCommand.RELEASE
+    if bad == 'out_of_order':
+        reply = peer.send(8, 5 * PERIOD_S, omega[8])  # stamped before step 7
+    else:
+        reply = peer.send(8, 8 * PERIOD_S, bad)
+    assert reply.command == ValveCommand.APPLY
+    status = peer.wait_status(lambda s: s.phase == AbsStatus.PHASE_FAULT)
+    faulted = peer.statuses.index(status) + 1
+    assert status.fault_code == code and reason in status.fault_text
+    assert status.rejected_sample_count == 1
+    assert status.last_command == ValveCommand.APPLY
+    error = peer.wait_diagnostic(DiagnosticStatus.ERROR)
+    assert reason in error.message
+    # APPLY while recovering: 3 valid samples clear the fault, then control resumes
+    replies = [peer.send(k, k * PERIOD_S, omega[k]).command for k in range(9, 14)]
+    assert replies[:2] == [ValveCommand.APPLY] * 2
+    assert not peer.node.fault_monitor.faulted
+    cleared = peer.wait_status(lambda s: s.fault_code == AbsStatus.FAULT_NONE, since=faulted)
+    assert cleared.phase != AbsStatus.PHASE_FAULT and cleared.rejected_sample_count == 1
+    assert ValveCommand.RELEASE in replies[2:]  # still decelerating hard: releases again
+
+
+def test_sensor_dropout_gives_apply_and_a_timeout_fault(cbm_peer):
+    peer = cbm_peer(
+        surface='wet',
+        r_boundaries=['R2'],
+        release_delay_s=0.5,
+        sensor_timeout_s=0.2,
+        fault_recovery_samples=2,
+    )
+    omega = decelerating_trace(30)
+    for k in range(6):
+        peer.send(k, k * PERIOD_S, omega[k])
+    assert peer.commands[-1].command == ValveCommand.RELEASE
+    count = len(peer.commands)
+    # no more samples: the watchdog (wall clock here) raises the fault and commands APPLY
+    status = peer.wait_status(lambda s: s.fault_code == AbsStatus.FAULT_SENSOR_TIMEOUT, 5.0)
+    assert status.phase == AbsStatus.PHASE_FAULT
+    assert 'no valid wheel-speed sample for' in status.fault_text
+    assert spin_until(peer.executor, lambda: len(peer.commands) > count, 2.0)
+    failsafe = peer.commands[count]
+    assert failsafe.command == ValveCommand.APPLY and failsafe.step == 5
+    assert 'sensor_timeout_s 0.2' in peer.wait_diagnostic(DiagnosticStatus.ERROR).message
+    # samples resume: APPLY until 2 valid samples, then control again
+    assert peer.send(6, 0.5, omega[6]).command == ValveCommand.APPLY
+    faulted = len(peer.statuses)
+    peer.send(7, 0.501, omega[7])
+    cleared = peer.wait_status(lambda s: s.fault_code == AbsStatus.FAULT_NONE, since=faulted)
+    assert cleared.rejected_sample_count == 0  # a dropout rejects no sample
+
+
+def test_timeout_runs_on_simulated_time(cbm_peer):
+    peer = cbm_peer(use_sim_time=True, sensor_timeout_s=0.05)
+    clock = peer.peer.create_publisher(Clock, '/clock', 10)
+    assert wait_for_match(peer.executor, clock)
+    omega = decelerating_trace(5, decel_mps2=5.0)
+
+    def tick(time_s):
+        clock.publish(Clock(clock=seconds_stamp(time_s)))
+        target = round(time_s * 1e9)
+        assert spin_until(
+            peer.executor, lambda: peer.node.get_clock().now().nanoseconds == target, 5.0
+        )
+
+    for k in range(5):
+        tick(k * PERIOD_S)
+        peer.send(k, k * PERIOD_S, omega[k])
+    # wall time passes, simulated time does not: no fault
+    spin_until(peer.executor, lambda: False, 0.3)
+    assert not peer.node.fault_monitor.faulted
+    # 60 ms of simulated time without a sample: fault (the watchdog fires on /clock)
+    for k in range(5, 70):
+        tick(k * PERIOD_S)
+    peer.wait_status(lambda s: s.fault_code == AbsStatus.FAULT_SENSOR_TIMEOUT)
+
+
+@pytest.mark.parametrize(
+    ('name', 'value', 'message'),
+    [
+        ('k1_mps2', -5.0, r'k1_mps2 = -5.0 is out of its range \[0.0, 1000.0\]'),
+        ('release_delay_s', 20.0, 'release_delay_s = 20.0 is out of its range'),
+        ('estimator_window_samples', 100, r'estimator_window_samples = 100 .*range \[3, 64\]'),
+        ('sensor_timeout_s', -1.0, 'sensor_timeout_s = -1.0 is out of its range'),
+        ('k2_per_s', 3, "k2_per_s: .*'INTEGER'.*decimal point"),
+        ('r_boundaries', 'R2', "r_boundaries: .*expecting type 'STRING_ARRAY'"),
+        ('p_boundary', 'P9', r"p_boundary = 'P9' is not one of \['P1', 'P2', 'P3'\]"),
+        ('status_rate_hz', 0.0, 'status_rate_hz = 0.0 is out of its range'),
+        ('k1_mps2', 0.0, 'k1_mps2: 0.0 must be greater than 0'),
+        ('r_boundaries', ['R2', 'R7'], "r_boundaries \\['R2', 'R7'\\] must be"),
+        ('surface', 'mud', r"unknown surface 'mud'.*\['dry', 'ice', 'snow', 'wet'\]"),
+    ],
+)
+def test_bad_parameter_at_declaration_is_refused_with_a_clear_error(
+    ros_context, name, value, message
+):
+    with pytest.raises(ConfigError, match=message):
+        CbmNode(context=ros_context, parameter_overrides=[Parameter(name, value=value)])
+
+
+def test_bad_parameter_makes_main_exit_with_code_2():
+    assert main(['--ros-args', '-p', 'k1_mps2:=-1.0']) == 2
+
+
+def test_run_time_parameter_changes_are_validated(cbm_peer):
+    peer = cbm_peer()
+    node = peer.node
+    refusals = {
+        'k1_mps2': (-1.0, 'out of range'),
+        'surface': ('mud', "unknown surface 'mud'"),
+        'r_boundaries': (['R9'], "'R9'"),
+        'p_boundary': ('P0', "'P0' is not one of"),
+        'status_rate_hz': (10.0, 'read-only'),
+        'estimator_window_samples': (2, 'out of range'),
+        'sensor_timeout_s': (0.0, 'sensor_timeout_s: 0.0 must be greater than 0'),
+    }
+    for name, (value, reason) in refusals.items():
+        (result,) = node.set_parameters([Parameter(name, value=value)])
+        assert not result.successful, name
+        assert reason in result.reason, (name, result.reason)
+    assert node.controller.params.cbm.k1_mps2 == 16.38  # dry entry, unchanged
+    (result,) = node.set_parameters([Parameter('surface', value='ice')])
+    assert result.successful, result.reason
+    assert node.controller.params.cbm.k1_mps2 == 51.59
+    assert node.controller.params.cbm.release_delay_s == 0.056
+    results = node.set_parameters(
+        [Parameter('k1_mps2', value=40.0), Parameter('r_boundaries', value=['R3', 'R5'])]
+    )
+    assert all(r.successful for r in results)
+    assert node.controller.params.cbm.k1_mps2 == 40.0
+    assert node.controller.params.cbm.r_boundaries == ('R3', 'R5')
+    (result,) = node.set_parameters([Parameter('sensor_timeout_s', value=0.1)])
+    assert result.successful and node.fault_monitor.settings.sensor_timeout_s == 0.1
+    assert peer.wait_status(lambda s: s.surface == 'ice')
+
+
+def test_explicit_gains_override_the_table(ros_context):
+    node = CbmNode(
+        context=ros_context,
+        parameter_overrides=[
+            Parameter('surface', value='snow'),
+            Parameter('release_delay_s', value=0.01),
+        ],
+    )
+    try:
+        cbm = node.controller.params.cbm
+        assert (cbm.k1_mps2, cbm.k3_mps2, cbm.release_delay_s) == (30.43, 30.43, 0.01)
+    finally:
+        node.destroy_node()
+
+
+@pytest.mark.parametrize(
+    ('controller', 'slips', 'expected'),
+    [
+        ('bangbang', [-0.05, -0.15, -0.09, -0.4], [0, 2, 0, 2]),
+        ('oracle', [-0.05, -0.118, -0.2, -0.11], [0, 1, 2, 0]),  # wet peak -0.1175 +- 0.005
+    ],
+)
+def test_reference_controller_acts_on_the_true_slip(cbm_peer, controller, slips, expected):
+    peer = cbm_peer(
+        ReferenceControllerNode,
+        PlantState,
+        'plant/state',
+        controller=controller,
+        surface='wet',
+        oracle_band=0.005,
+    )
+    got = [peer.send(k, k * PERIOD_S, slip).command for k, slip in enumerate(slips)]
+    assert got == expected
+    status = peer.wait_status(lambda s: s.release_count == expected.count(2))
+    assert status.surface == 'wet' and status.wheel_speed_radps == 19.0
+    values = {kv.key: kv.value for kv in peer.wait_diagnostic(DiagnosticStatus.OK).values}
+    assert values['controller'] == controller
+
+
+def test_reference_controller_kinematic_slip_and_nan(cbm_peer):
+    peer = cbm_peer(ReferenceControllerNode, PlantState, 'plant/state', slip_source='kinematic')
+    # the relaxed slip says release, the kinematic one (selected) says apply
+    assert peer.send(0, 0.0, -0.5, kinematic_slip=-0.05).command == ValveCommand.APPLY
+    assert peer.send(1, 0.001, -0.05, kinematic_slip=-0.5).command == ValveCommand.RELEASE
+    assert peer.send(2, 0.002, -0.05, kinematic_slip=math.nan).command == ValveCommand.APPLY
+
+
+def test_stamp_before_the_epoch_is_out_of_order_only_after_a_later_one(cbm_peer):
+    peer = cbm_peer()
+    assert peer.send(0, 0.0, 19.0, stamp=Time(sec=5)).command == ValveCommand.APPLY
+    assert peer.send(1, 0.0, 19.0, stamp=Time(sec=4)).command == ValveCommand.APPLY
+    assert peer.node.fault_monitor.fault_code == AbsStatus.FAULT_OUT_OF_ORDER

@@ -1,22 +1,43 @@
 """In-process tests of the ``cbm`` and ``reference_controller`` nodes (real rclpy, no launch)."""
 
+import dataclasses
 import math
 
 import numpy as np
 import pytest
+import yaml
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.parameter import Parameter
 from rclpy.qos import qos_profile_sensor_data
 from rosgraph_msgs.msg import Clock
 
+from ebike_abs_controller.cbm import (
+    PHASE_APPLY,
+    PHASE_FAULT,
+    PHASE_HOLD,
+    PHASE_PASSIVE,
+    PHASE_RELEASE,
+)
 from ebike_abs_controller.cbm_node import CbmNode, main
-from ebike_abs_controller.controller import Controller, ControllerSettings
+from ebike_abs_controller.controller import (
+    NODE_SETTINGS,
+    Controller,
+    ControllerSettings,
+    load_controller_settings,
+)
+from ebike_abs_controller.fault_monitor import (
+    FAULT_INVALID_SAMPLE,
+    FAULT_NONE,
+    FAULT_OUT_OF_ORDER,
+    FAULT_SENSOR_TIMEOUT,
+)
 from ebike_abs_controller.reference_controller_node import ReferenceControllerNode
 from ebike_abs_msgs.msg import AbsStatus, PlantState, ValveCommand, WheelSpeed
 from ebike_abs_plant.config import ConfigError
 from ebike_abs_plant.node_params import seconds_stamp
-from ros_helpers import spin_until, wait_for_match
+from ebike_abs_plant.valve_timing import COMMAND_APPLY, COMMAND_HOLD, COMMAND_RELEASE
+from ros_helpers import private_context, spin_until, wait_for_match
 
 PERIOD_S = 1e-3
 RADIUS_M = 0.3517
@@ -360,3 +381,39 @@ def test_stamp_before_the_epoch_is_out_of_order_only_after_a_later_one(cbm_peer)
     assert peer.send(0, 0.0, 19.0, stamp=Time(sec=5)).command == ValveCommand.APPLY
     assert peer.send(1, 0.0, 19.0, stamp=Time(sec=4)).command == ValveCommand.APPLY
     assert peer.node.fault_monitor.fault_code == AbsStatus.FAULT_OUT_OF_ORDER
+
+
+def test_constants_match_the_interfaces():
+    assert (AbsStatus.PHASE_PASSIVE, AbsStatus.PHASE_APPLY, AbsStatus.PHASE_RELEASE) == (
+        PHASE_PASSIVE,
+        PHASE_APPLY,
+        PHASE_RELEASE,
+    )
+    assert (AbsStatus.PHASE_HOLD, AbsStatus.PHASE_FAULT) == (PHASE_HOLD, PHASE_FAULT)
+    assert (ValveCommand.APPLY, ValveCommand.HOLD, ValveCommand.RELEASE) == (
+        COMMAND_APPLY,
+        COMMAND_HOLD,
+        COMMAND_RELEASE,
+    )
+    assert (
+        AbsStatus.FAULT_NONE,
+        AbsStatus.FAULT_SENSOR_TIMEOUT,
+        AbsStatus.FAULT_INVALID_SAMPLE,
+        AbsStatus.FAULT_OUT_OF_ORDER,
+    ) == (FAULT_NONE, FAULT_SENSOR_TIMEOUT, FAULT_INVALID_SAMPLE, FAULT_OUT_OF_ORDER)
+
+
+def test_params_file_starts_the_node_with_the_batch_runner_settings(repo_root):
+    path = repo_root / 'config' / 'cbm.params.yaml'
+    with private_context(['--ros-args', '--params-file', str(path)]) as context:
+        node = CbmNode(context=context)
+        try:
+            assert node.controller.params == load_controller_settings().controller_params('cbm')
+            declared = set(node.list_parameters([], 0).names)
+            in_file = set(yaml.safe_load(path.read_text())['/**']['ros__parameters'])
+            assert in_file <= declared
+            # the node-only keys the batch runner leaves out are exactly the node's own
+            node_only = declared - {f.name for f in dataclasses.fields(ControllerSettings)}
+            assert node_only - {'start_type_description_service'} == set(NODE_SETTINGS)
+        finally:
+            node.destroy_node()

@@ -207,6 +207,7 @@ def test_rosbags_messages_round_trip_with_qos(tmp_path, typestore, storage):
     np.testing.assert_allclose(valve.header_stamp_s, 3.25)
     np.testing.assert_array_equal(valve.log_time_ns, [10, 11, 12, 13])
     assert 'header.frame_id' not in valve.fields  # strings are not numeric fields
+    assert 'APPLY' not in valve.fields  # nor are message constants
     np.testing.assert_array_equal(series['/brake/lever_pressure']['data'], [70.0])
     with AnyReader([path]) as reader:
         (lever,) = [c for c in reader.connections if c.topic == '/brake/lever_pressure']

@@ -43,6 +43,7 @@ setup(
     extras_require={'test': ['pytest']},
     entry_points={
         'console_scripts': [
+            'analyze = ebike_abs_tuner.analyze:main',
             'recorder = ebike_abs_tuner.recorder_node:main',
             'simulate = ebike_abs_tuner.simulate:main',
             'tune = ebike_abs_tuner.tune:main',

@@ -7,8 +7,9 @@ the bag, so any rosbag2 reader (ros2 bag, Foxglove, PlotJuggler, rosbags) decode
 project. It takes CDR bytes as they are (rclpy raw subscriptions deliver exactly those).
 
 The reader returns, per topic, numpy arrays of every numeric field (nested fields joined with
-dots, e.g. ``header.stamp.sec``) and the bag's receive timestamps. Every failure to open or decode a
-bag is raised as :class:`BagError` with a message that names the path.
+dots, e.g. ``header.stamp.sec``) and the bag's receive timestamps; :func:`read_run_trace` turns an
+episode's bag into the aligned signals of one braking run. Every failure to open or decode a bag
+is raised as :class:`BagError` with a message that names the path.
 """
 
 from __future__ import annotations
@@ -36,7 +37,12 @@ from rosbags.rosbag2 import StoragePlugin, Writer, WriterError
 from rosbags.typesys import Stores, TypesysError, get_types_from_msg, get_typestore
 from rosbags.typesys.store import Typestore
 
+from ebike_abs_tuner.kpis import APPLY, HOLD, RELEASE
+
 INTERFACE_PACKAGE = 'ebike_abs_msgs'
+PLANT_STATE_TYPE = 'ebike_abs_msgs/msg/PlantState'
+VALVE_COMMAND_TYPE = 'ebike_abs_msgs/msg/ValveCommand'
+ABS_STATUS_TYPE = 'ebike_abs_msgs/msg/AbsStatus'
 STORAGES = {'mcap': StoragePlugin.MCAP, 'sqlite3': StoragePlugin.SQLITE3}
 ROSBAG2_VERSION = 9  # rosbag2 format of ROS 2 Jazzy
 ACTION_PARTS = ('Goal', 'Result', 'Feedback')  # rosidl's RunEpisode_Goal, _Result, _Feedback
@@ -420,6 +426,8 @@ def read_bag(path: str | Path, topics: Collection[str] | None = None) -> dict[st
 def _numeric_fields(message: object, prefix: str) -> Iterator[tuple[str, bool | int | float]]:
     """Yield (dotted name, value) for every scalar numeric field of a rosbags message."""
     for field in dataclasses.fields(message):
+        if str(field.type).startswith('ClassVar'):
+            continue  # message constants (ValveCommand.APPLY, ...) are not data
         value = getattr(message, field.name)
         name = prefix + field.name
         if isinstance(value, (bool, int, float, np.bool_, np.integer, np.floating)):
@@ -433,3 +441,152 @@ def _columns(rows: list[dict[str, bool | int | float]]) -> dict[str, np.ndarray]
     if not rows:
         return {}
     return {name: np.array([row[name] for row in rows]) for name in rows[0]}
+
+
+@dataclass(frozen=True)
+class RunTrace:
+    """One braking run read from a bag, on the plant's control periods.
+
+    Attributes
+    ----------
+    label : str
+        Name of the run (default: the bag directory's name, or its parent's if it is ``bag``).
+    bag_path : Path
+        The bag it was read from.
+    t_s : np.ndarray
+        Shape (T,): PlantState stamp (simulated time) since the first state.
+    step : np.ndarray
+        Shape (T,): control-period index k, strictly increasing (repeated states dropped).
+    position_m, speed_mps, wheel_speed_radps : np.ndarray
+        Shape (T,): x, v_x and omega of eq. 2.1.
+    relaxed_slip, kinematic_slip : np.ndarray
+        Shape (T,): kappa (eq. 2.10) and (omega R - v_x) / v_x (eq. 2.9).
+    caliper_pressure_bar, lever_pressure_bar : np.ndarray
+        Shape (T,): caliper and master-cylinder pressure.
+    fx_n, fz_n : np.ndarray
+        Shape (T,): tyre longitudinal force F_x (eq. 2.13) and normal force F_z (eq. 2.15).
+    valve_command : np.ndarray
+        Shape (T,): ValveCommand code in force at each state (0 APPLY, 1 HOLD, 2 RELEASE).
+    valve_command_source : str
+        Topic the commands came from, or 'plant valve states' when the bag has no ValveCommand.
+    status_t_s, wheel_deceleration_mps2 : np.ndarray or None
+        Shape (M,): AbsStatus stamps (same time origin) and the controller's -omega_dot R
+        estimate; None when the bag has no AbsStatus.
+    """
+
+    label: str
+    bag_path: Path
+    t_s: np.ndarray
+    step: np.ndarray
+    position_m: np.ndarray
+    speed_mps: np.ndarray
+    wheel_speed_radps: np.ndarray
+    relaxed_slip: np.ndarray
+    kinematic_slip: np.ndarray
+    caliper_pressure_bar: np.ndarray
+    lever_pressure_bar: np.ndarray
+    fx_n: np.ndarray
+    fz_n: np.ndarray
+    valve_command: np.ndarray
+    valve_command_source: str
+    status_t_s: np.ndarray | None = None
+    wheel_deceleration_mps2: np.ndarray | None = None
+
+
+def run_label(path: str | Path) -> str:
+    """Default name of a run: ``runs/wet_abs_on/bag`` -> ``wet_abs_on``, ``x/run3`` -> ``run3``."""
+    bag = Path(path).resolve()
+    if bag.is_file():
+        bag = bag.parent
+    return bag.parent.name if bag.name == 'bag' and bag.parent.name else bag.name
+
+
+def read_run_trace(path: str | Path, label: str | None = None) -> RunTrace:
+    """Read one episode's bag into a :class:`RunTrace`.
+
+    Topics are found by type, so namespaced episodes (``/<ns>/plant/state``) read the same. Plant
+    states repeated by the lock-step retransmission are dropped (first message of each step
+    kept). Valve commands are held from the step they answer until the next one (zero-order hold;
+    APPLY before the first); without a ValveCommand topic they are derived from the plant's valve
+    states (hold open: APPLY, both closed: HOLD, release open: RELEASE).
+
+    Parameters
+    ----------
+    path : str or Path
+        Bag directory.
+    label : str, optional
+        Run name; default :func:`run_label`.
+
+    Returns
+    -------
+    RunTrace
+        The run's signals.
+
+    Raises
+    ------
+    BagError
+        If the bag cannot be read, has no (or several) PlantState topics, or fewer than 2 states.
+    """
+    bag = Path(path)
+    series = read_bag(bag)
+    plant = _single_topic(bag, series, PLANT_STATE_TYPE, required=True)
+    steps, first = np.unique(plant['step'] if len(plant) else [], return_index=True)
+    if steps.size < 2:
+        raise BagError(f'{bag}: {plant.topic} holds {steps.size} plant state(s), need at least 2')
+    stamps_s = plant.header_stamp_s[first]
+    t0_s = stamps_s[0]
+
+    commands = _single_topic(bag, series, VALVE_COMMAND_TYPE, required=False)
+    if commands is not None and len(commands):
+        order = np.argsort(commands['step'], kind='stable')
+        command_steps, codes = commands['step'][order], commands['command'][order]
+        index = np.searchsorted(command_steps, steps, side='right') - 1
+        valve_command = np.where(index >= 0, codes[np.maximum(index, 0)], APPLY)
+        source = commands.topic
+    else:
+        hold_open = plant['hold_valve_open'][first]
+        release_open = plant['release_valve_open'][first]
+        valve_command = np.where(release_open, RELEASE, np.where(hold_open, APPLY, HOLD))
+        source = 'plant valve states'
+
+    status = _single_topic(bag, series, ABS_STATUS_TYPE, required=False)
+    has_status = status is not None and len(status) > 0
+
+    def column(name: str) -> np.ndarray:
+        return plant[name][first].astype(float)
+
+    return RunTrace(
+        label=label or run_label(bag),
+        bag_path=bag,
+        t_s=stamps_s - t0_s,
+        step=steps,
+        position_m=column('position_m'),
+        speed_mps=column('speed_mps'),
+        wheel_speed_radps=column('wheel_speed_radps'),
+        relaxed_slip=column('relaxed_slip'),
+        kinematic_slip=column('kinematic_slip'),
+        caliper_pressure_bar=column('caliper_pressure_bar'),
+        lever_pressure_bar=column('lever_pressure_bar'),
+        fx_n=column('longitudinal_force_n'),
+        fz_n=column('normal_force_n'),
+        valve_command=valve_command.astype(np.int64),
+        valve_command_source=source,
+        status_t_s=status.header_stamp_s - t0_s if has_status else None,
+        wheel_deceleration_mps2=status['wheel_deceleration_mps2'] if has_status else None,
+    )
+
+
+def _single_topic(
+    bag: Path, series: dict[str, TopicSeries], msgtype: str, *, required: bool
+) -> TopicSeries | None:
+    """The one topic of type ``msgtype``; None if absent and not required (BagError if required)."""
+    matches = [s for s in series.values() if s.msgtype == msgtype]
+    if len(matches) > 1:
+        names = ', '.join(sorted(s.topic for s in matches))
+        raise BagError(f'{bag}: several {msgtype} topics ({names}): record one episode per bag')
+    if not matches:
+        if required:
+            present = ', '.join(sorted(series)) or 'none'
+            raise BagError(f'{bag}: no {msgtype} topic in the bag (topics: {present})')
+        return None
+    return matches[0]

@@ -1,0 +1,226 @@
+"""``analyze`` CLI: KPIs, plots and a report of recorded braking runs (rosbag2 files).
+
+    analyze BAG [BAG ...] [--output DIR] [--stop-speed-kmh 8] [--window-s 0.85] [--oracle BAG]
+            [--k1-mps2 K1] [--k3-mps2 K3] [--json]
+
+Reads each bag's PlantState, ValveCommand and AbsStatus topics (found by type, so namespaced
+episodes work), computes the KPIs of :mod:`ebike_abs_tuner.kpis`, writes ``summary.json``,
+``report.md`` and PNG plots into the output directory (default: the directory holding the first
+bag, i.e. ``runs/<name>/`` for ``runs/<name>/bag``) and prints a table of the runs side by side
+(or the summary as JSON with ``--json``). Any error (missing or corrupt bag, absent topic, bad
+data) is one line on stderr and exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from ebike_abs_plant.config import ConfigError
+from ebike_abs_plant.parameters import load_bike_params
+from ebike_abs_tuner.bag_io import BagError, RunTrace, read_run_trace
+from ebike_abs_tuner.kpis import DEFAULT_WINDOW_S, KMH_PER_MPS, compute_kpis
+from ebike_abs_tuner.plots import plot_comparison, plot_run
+from ebike_abs_tuner.report import (
+    kpi_table,
+    load_thesis_table,
+    thesis_comparison_table,
+    write_report,
+)
+
+EXIT_ERROR = 2
+DEFAULT_STOP_SPEED_KMH = 8.0  # thesis runs end at 8 km/h
+
+
+def _non_negative(text: str) -> float:
+    value = _finite(text)
+    if value < 0.0:
+        raise argparse.ArgumentTypeError(f'{text!r} is negative')
+    return value
+
+
+def _positive(text: str) -> float:
+    value = _finite(text)
+    if value <= 0.0:
+        raise argparse.ArgumentTypeError(f'{text!r} is not positive')
+    return value
+
+
+def _finite(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f'{text!r} is not a number') from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f'{text!r} is not finite')
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Command-line interface of ``analyze``."""
+    parser = argparse.ArgumentParser(
+        prog='analyze', description='KPIs, plots and report of recorded braking runs (rosbag2).'
+    )
+    parser.add_argument('bags', nargs='+', type=Path, metavar='BAG', help='rosbag2 directories')
+    parser.add_argument(
+        '--output', type=Path, help='output directory (default: the directory of the first BAG)'
+    )
+    parser.add_argument(
+        '--stop-speed-kmh',
+        type=_non_negative,
+        default=DEFAULT_STOP_SPEED_KMH,
+        help='speed that ends the braking distance (default: %(default)s km/h)',
+    )
+    parser.add_argument(
+        '--window-s',
+        type=_positive,
+        default=DEFAULT_WINDOW_S,
+        help='window of the "distance within T" KPI (default: %(default)s s, thesis table 3.3)',
+    )
+    parser.add_argument(
+        '--oracle', type=Path, metavar='BAG', help='reference run for the adhesion ratio'
+    )
+    parser.add_argument('--k1-mps2', type=_positive, help='CBM P1 threshold to draw')
+    parser.add_argument('--k3-mps2', type=_finite, help='CBM R3 threshold to draw')
+    parser.add_argument('--json', action='store_true', help='print the summary as JSON')
+    return parser
+
+
+def run_kpis(
+    trace: RunTrace,
+    *,
+    stop_speed_mps: float,
+    window_s: float,
+    oracle_adhesion_utilisation: float | None = None,
+) -> dict[str, object]:
+    """KPIs of one run (the relaxed slip kappa is the slip of every slip KPI)."""
+    return compute_kpis(
+        trace.t_s,
+        trace.speed_mps,
+        trace.position_m,
+        trace.relaxed_slip,
+        trace.caliper_pressure_bar,
+        trace.fx_n,
+        trace.fz_n,
+        trace.valve_command,
+        stop_speed_mps=stop_speed_mps,
+        window_s=window_s,
+        oracle_adhesion_utilisation=oracle_adhesion_utilisation,
+    )
+
+
+def analyze(args: argparse.Namespace) -> dict[str, object]:
+    """Read the bags, compute KPIs, write plots, summary.json and report.md.
+
+    Returns
+    -------
+    dict[str, object]
+        The summary written to summary.json.
+
+    Raises
+    ------
+    BagError, ConfigError, ValueError, OSError
+        On a bad bag, missing configuration, bad data or an unwritable output directory.
+    """
+    stop_speed_mps = args.stop_speed_kmh / KMH_PER_MPS
+    wheel_radius_m = load_bike_params().vehicle.wheel_radius_m
+    thesis_m = load_thesis_table()
+    output = args.output if args.output is not None else args.bags[0].resolve().parent
+    traces = _unique_labels([read_run_trace(bag) for bag in args.bags])
+    oracle_adhesion = None
+    if args.oracle is not None:
+        oracle = run_kpis(
+            read_run_trace(args.oracle), stop_speed_mps=stop_speed_mps, window_s=args.window_s
+        )
+        oracle_adhesion = oracle['adhesion_utilisation']
+    runs = {
+        trace.label: run_kpis(
+            trace,
+            stop_speed_mps=stop_speed_mps,
+            window_s=args.window_s,
+            oracle_adhesion_utilisation=oracle_adhesion,
+        )
+        for trace in traces
+    }
+    plots = {
+        trace.label: plot_run(
+            trace,
+            output / f'{trace.label}.png',
+            wheel_radius_m=wheel_radius_m,
+            k1_mps2=args.k1_mps2,
+            k3_mps2=args.k3_mps2,
+        ).name
+        for trace in traces
+    }
+    if len(traces) > 1:
+        plots['comparison'] = plot_comparison(
+            traces, output / 'comparison.png', wheel_radius_m=wheel_radius_m
+        ).name
+    notes = {
+        trace.label: f'{trace.bag_path}, {trace.t_s.size} states, valve commands from '
+        f'{trace.valve_command_source}'
+        for trace in traces
+    }
+    summary = {
+        'settings': {
+            'stop_speed_mps': stop_speed_mps,
+            'window_s': args.window_s,
+            'oracle_bag': str(args.oracle) if args.oracle is not None else None,
+        },
+        'runs': {
+            trace.label: {
+                'bag': str(trace.bag_path),
+                'valve_command_source': trace.valve_command_source,
+                'kpis': runs[trace.label],
+            }
+            for trace in traces
+        },
+        'thesis_table_3_3_m': thesis_m,
+    }
+    output.mkdir(parents=True, exist_ok=True)
+    (output / 'summary.json').write_text(json.dumps(summary, indent=2, allow_nan=False) + '\n')
+    write_report(output / 'report.md', runs, thesis_m=thesis_m, notes=notes, plots=plots)
+    summary['output'] = str(output)
+    return summary
+
+
+def _unique_labels(traces: list[RunTrace]) -> list[RunTrace]:
+    """Make run labels unique by appending -2, -3, ... to repeats."""
+    seen: dict[str, int] = {}
+    unique = []
+    for trace in traces:
+        count = seen.get(trace.label, 0) + 1
+        seen[trace.label] = count
+        if count > 1:
+            trace = RunTrace(**{**trace.__dict__, 'label': f'{trace.label}-{count}'})
+        unique.append(trace)
+    return unique
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``analyze`` executable; returns the exit code."""
+    args = build_parser().parse_args(argv)
+    try:
+        summary = analyze(args)
+    except (BagError, ConfigError, ValueError, OSError) as err:
+        print(f'analyze: error: {err}', file=sys.stderr)
+        return EXIT_ERROR
+    if args.json:
+        print(json.dumps(summary, indent=2))
+        return 0
+    runs = {label: run['kpis'] for label, run in summary['runs'].items()}
+    print(kpi_table(runs))
+    comparison = thesis_comparison_table(runs, summary['thesis_table_3_3_m'])
+    if comparison is not None:
+        print('\nthesis table 3.3 (distance within the window):')
+        print(comparison)
+    print(f'\nwrote summary.json, report.md and plots to {summary["output"]}')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

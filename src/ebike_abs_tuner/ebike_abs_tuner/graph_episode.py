@@ -1,0 +1,836 @@
+"""One braking episode on the node graph: separate processes talking over real DDS topics.
+
+:func:`run_graph_episode` starts the installed executables the way ``ros2 run`` finds them
+(``<ament prefix of PKG>/lib/PKG/EXE``), each as its own process:
+
+* ``ebike_abs_plant plant`` (``autostart: false``, ``exit_on_finish: true``, the scenario as
+  parameters), ``wheel_speed_sensor`` and ``valve_actuator``;
+* the controller: ``ebike_abs_controller cbm`` for ``cbm`` (gains from the surface's entry of the
+  gain table unless given) and for ``none`` (ABS off, see :data:`CONTROLLER_NODES`), or
+  ``reference_controller`` for ``bangbang`` and ``oracle``;
+* optionally ``ebike_abs_tuner recorder``, writing the episode's rosbag2.
+
+Every process gets ``--ros-args -p use_sim_time:=true -r __ns:=/<ns> -r /clock:=/<ns>/clock``
+with a namespace unique to the episode, so several episodes share one ROS domain without hearing
+each other. An observer node in this process (a private rclpy context) waits until every
+publisher and subscription of the loop (and of the recorder) is in the ROS graph and the plant's
+``~/start`` service is there, starts the episode, follows ``plant/state`` and
+``abs/valve_command`` to collect the trace, and reports progress through a callback. When the
+plant reports ``finished`` (and exits), the processes are stopped (SIGINT, then SIGTERM and
+SIGKILL after timeouts; always, also on errors) and the KPIs are computed with
+:func:`ebike_abs_tuner.kpis.compute_kpis`.
+
+Failures raise :class:`GraphEpisodeError` with a message that says what happened: a process that
+exits early (with the last lines of its output), a lock-step timeout of the plant, a graph that does
+not connect, or the overall wall-clock timeout. Nothing here waits without a bound.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import os
+import secrets
+import shutil
+import signal
+import subprocess
+import tempfile
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import rclpy
+from ament_index_python.packages import PackageNotFoundError, get_package_prefix
+from rclpy.context import Context
+from rclpy.experimental import EventsExecutor
+from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from std_srvs.srv import Trigger
+
+from ebike_abs_msgs.msg import PlantState, ValveCommand
+from ebike_abs_plant.config import ConfigError, config_path
+from ebike_abs_plant.scenario import Scenario
+from ebike_abs_tuner.kpis import APPLY, DEFAULT_WINDOW_S, compute_kpis
+
+PLANT_PACKAGE = 'ebike_abs_plant'
+CONTROLLER_PACKAGE = 'ebike_abs_controller'
+TUNER_PACKAGE = 'ebike_abs_tuner'
+CONTROLLERS = ('none', 'cbm', 'bangbang', 'oracle')  # none: ABS off
+GAIN_NAMES = ('k1_mps2', 'k2_per_s', 'k3_mps2', 'k5_mps2', 'release_delay_s')
+
+STATE_TOPIC = 'plant/state'
+SPEED_TOPIC = 'wheel/speed'
+COMMAND_TOPIC = 'abs/valve_command'
+VALVE_TOPIC = 'abs/valve_state'
+STATUS_TOPIC = 'abs/status'
+CLOCK_TOPIC = 'clock'  # /clock, remapped into the episode's namespace
+DIAGNOSTICS_TOPIC = 'diagnostics'  # /diagnostics, remapped likewise
+#: what the recorder writes: every topic of the graph with a publisher (brake/lever_pressure has
+#: none here: the lever input is the scenario's)
+RECORDED_TOPICS = (
+    CLOCK_TOPIC,
+    STATE_TOPIC,
+    SPEED_TOPIC,
+    COMMAND_TOPIC,
+    VALVE_TOPIC,
+    STATUS_TOPIC,
+    DIAGNOSTICS_TOPIC,
+)
+
+TRACE_FIELDS = (
+    'step',
+    'time_s',
+    'position_m',
+    'speed_mps',
+    'wheel_speed_radps',
+    'slip',
+    'caliper_pressure_bar',
+    'fx_n',
+    'fz_n',
+    'finished',
+)
+
+OUTPUT_TAIL_LINES = 15
+SIGINT_TIMEOUT_S = 5.0  # per group of processes, then SIGTERM
+SIGTERM_TIMEOUT_S = 3.0  # then SIGKILL
+PLANT_EXIT_TIMEOUT_S = 3.0  # the plant exits by itself after its finished repeats
+RECORDER_CLOSE_TIMEOUT_S = 15.0  # the recorder closes its bag on SIGINT
+POLL_PERIOD_S = 0.1  # wall-clock period of process checks while spinning
+FINAL_STATE_GRACE_S = 0.5  # after the plant exited: time for its last states to be processed
+SPIN_STEP_S = 0.05
+FEEDBACK_PERIOD_S = 0.1  # at most this often (wall clock), plus the final state
+STATE_QUEUE_DEPTH = 1000  # best-effort plant/state: room for a slow observer
+COMMAND_QUEUE_DEPTH = 1000
+_episode_counter = itertools.count(1)
+
+FeedbackCallback = Callable[[float, float], None]  # (sim_time_s, speed_mps)
+ParameterValue = bool | int | float | str | tuple[str, ...]
+
+
+class GraphEpisodeError(RuntimeError):
+    """The episode could not be run on the graph; the message says why."""
+
+
+class EpisodeCancelledError(GraphEpisodeError):
+    """The caller asked to stop the episode (``should_stop`` returned True)."""
+
+
+@dataclass(frozen=True)
+class NodeLaunch:
+    """One node process of the episode.
+
+    Attributes
+    ----------
+    package, executable : str
+        What ``ros2 run`` would be given.
+    node_name : str
+        Name of the node the process creates (readiness checks look for it).
+    parameters : dict
+        ``-p name:=value`` arguments.
+    params_file : Path or None
+        ``--params-file`` given before the parameters (the node's file of ``config/``).
+    subscribes, publishes : tuple of str
+        Topics (relative to the episode namespace) the node must have in the graph before the
+        episode starts.
+    """
+
+    package: str
+    executable: str
+    node_name: str
+    parameters: dict[str, ParameterValue] = field(default_factory=dict)
+    params_file: Path | None = None
+    subscribes: tuple[str, ...] = ()
+    publishes: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class ControllerNode:
+    """How one controller kind runs on the graph: executable (= node name) and fixed parameters."""
+
+    executable: str
+    parameters: dict[str, ParameterValue]
+    subscribes: tuple[str, ...]
+
+
+#: The controller process per kind. ABS off (``none``) is the ``cbm`` node held in its PASSIVE
+#: phase (rider braking only: APPLY for every sample, the valves never move) by the largest
+#: ``min_active_speed_mps`` it accepts, 100 m/s (a wheel speed no scenario reaches: at most
+#: 120 km/h): the same commands as the batch runner's ``none`` controller, from the node a bike
+#: runs with ABS switched off.
+CONTROLLER_NODES: dict[str, ControllerNode] = {
+    'cbm': ControllerNode('cbm', {}, (SPEED_TOPIC,)),
+    'none': ControllerNode('cbm', {'min_active_speed_mps': 100.0}, (SPEED_TOPIC,)),
+    'bangbang': ControllerNode('reference_controller', {'controller': 'bangbang'}, (STATE_TOPIC,)),
+    'oracle': ControllerNode('reference_controller', {'controller': 'oracle'}, (STATE_TOPIC,)),
+}
+CONTROLLER_PARAMS_FILE = 'cbm.params.yaml'  # read by the batch runner too
+
+
+@dataclass(frozen=True)
+class EpisodeRequest:
+    """What to run.
+
+    Attributes
+    ----------
+    scenario : Scenario
+        Surface, road, lever input and end conditions (validated by :class:`Scenario`).
+    controller : str
+        One of :data:`CONTROLLERS`; ``none`` is ABS off.
+    gains : mapping
+        CBM gain overrides (names of :data:`GAIN_NAMES`); the others come from the surface's entry
+        of the gain table (k1, k3, release delay) and ``config/cbm.params.yaml`` (k2, k5).
+    bag_path : Path or None
+        Record a rosbag2 there (the directory must not exist yet); None: no recording.
+    log_dir : Path or None
+        Where each process's output goes (``<node>.log``); None: a temporary directory, removed
+        after a successful episode and kept (and named in the error) after a failed one.
+    window_s : float
+        Window of the "distance within T" KPI (thesis table 3.3: 0.85 s).
+    startup_timeout_s : float
+        Wall-clock bound for the processes to start and connect.
+    lockstep_timeout_s : float
+        The plant's ``lockstep_timeout_s``: wall-clock time without progress before it gives up.
+    wall_timeout_s : float or None
+        Overall wall-clock bound; None: ``startup_timeout_s + 30 s + 20 * max_duration_s``.
+    namespace : str or None
+        ROS namespace of the episode (``/name``); None: a unique one.
+    """
+
+    scenario: Scenario
+    controller: str = 'cbm'
+    gains: Mapping[str, float] = field(default_factory=dict)
+    bag_path: Path | None = None
+    log_dir: Path | None = None
+    window_s: float = DEFAULT_WINDOW_S
+    startup_timeout_s: float = 60.0
+    lockstep_timeout_s: float = 10.0
+    wall_timeout_s: float | None = None
+    namespace: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.controller not in CONTROLLERS:
+            raise ConfigError(f'unknown controller {self.controller!r}; known: {list(CONTROLLERS)}')
+        for name, value in self.gains.items():
+            if name not in GAIN_NAMES:
+                raise ConfigError(f'unknown gain {name!r}; known: {list(GAIN_NAMES)}')
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise ConfigError(f'gain {name}: expected a number, got {value!r}')
+            if not math.isfinite(value):
+                raise ConfigError(f'gain {name}: expected a finite number, got {value!r}')
+        for name in ('window_s', 'startup_timeout_s', 'lockstep_timeout_s'):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0.0):
+                raise ConfigError(f'{name} must be a finite number > 0, got {value!r}')
+        if self.wall_timeout_s is not None and not self.wall_timeout_s > 0.0:
+            raise ConfigError(f'wall_timeout_s must be > 0, got {self.wall_timeout_s!r}')
+        if self.bag_path is not None and Path(self.bag_path).exists():
+            raise ConfigError(f'bag path {self.bag_path} exists already: choose a new one')
+        if self.namespace is not None:
+            check_namespace(self.namespace)
+
+    @property
+    def overall_timeout_s(self) -> float:
+        """The wall-clock bound of the whole episode."""
+        if self.wall_timeout_s is not None:
+            return self.wall_timeout_s
+        return self.startup_timeout_s + 30.0 + 20.0 * self.scenario.max_duration_s
+
+
+@dataclass(frozen=True)
+class EpisodeResult:
+    """What a graph episode gave.
+
+    Attributes
+    ----------
+    kpis : dict
+        :func:`ebike_abs_tuner.kpis.compute_kpis` of the trace.
+    trace : dict of np.ndarray
+        :data:`TRACE_FIELDS` and ``valve_command``, one entry per plant state received (shape
+        (T,), in step order).
+    bag_path : Path or None
+        The rosbag2 written, if recorded.
+    namespace : str
+        ROS namespace the episode ran in.
+    wall_time_s : float
+        Wall-clock time from ``~/start`` to the finished state.
+    total_wall_time_s : float
+        Wall-clock time of the whole call, start-up and shut-down included.
+    missing_states : int
+        Plant states (steps) the observer did not receive (best-effort stream).
+    """
+
+    kpis: dict[str, float | int | bool | str | None]
+    trace: dict[str, np.ndarray]
+    bag_path: Path | None
+    namespace: str
+    wall_time_s: float
+    total_wall_time_s: float
+    missing_states: int
+
+    @property
+    def sim_time_s(self) -> float:
+        """Simulated time of the last state."""
+        return float(self.trace['time_s'][-1])
+
+    @property
+    def real_time_factor(self) -> float:
+        """Simulated time per wall-clock time of the stepping (> 1: faster than real time)."""
+        return self.sim_time_s / max(self.wall_time_s, 1e-9)
+
+    @property
+    def braking_distance_m(self) -> float:
+        """Distance to the stop speed, or covered until the end when it was not reached."""
+        distance = self.kpis['braking_distance_m']
+        return float(distance if distance is not None else self.kpis['distance_m'])
+
+    def summary(self) -> dict[str, float | int | bool | str | None]:
+        """The ``RunEpisode`` result fields (and the run's timing) as a JSON-ready dict."""
+        kpis = self.kpis
+        return {
+            'braking_distance_m': self.braking_distance_m,
+            'stop_time_s': kpis['stop_time_s'],
+            'stopped': kpis['stopped'],
+            'locked': kpis['locked'],
+            'min_slip': kpis['min_slip'],
+            'release_cycles': kpis['release_cycles'],
+            'peak_fx_n': kpis['peak_fx_n'],
+            'mean_decel_mps2': kpis['mean_decel_mps2'],
+            'window_distance_m': kpis['window_distance_m'],
+            'bag_path': str(self.bag_path) if self.bag_path is not None else '',
+            'sim_time_s': self.sim_time_s,
+            'wall_time_s': self.wall_time_s,
+            'real_time_factor': self.real_time_factor,
+            'missing_states': self.missing_states,
+        }
+
+
+def check_namespace(namespace: str) -> None:
+    """Raise ConfigError unless ``namespace`` is an absolute ROS namespace of one token."""
+    token = namespace[1:]
+    if not (
+        namespace.startswith('/')
+        and token
+        and (token[0].isalpha() or token[0] == '_')
+        and all(c.isalnum() or c == '_' for c in token)
+        and token.isascii()
+    ):
+        raise ConfigError(
+            f'namespace {namespace!r} must be "/" and one token of letters, digits and "_" '
+            '(not starting with a digit)'
+        )
+
+
+def unique_namespace(prefix: str = 'ebike_episode') -> str:
+    """A namespace no other episode (of this or another process) uses."""
+    return f'/{prefix}_{os.getpid()}_{next(_episode_counter)}_{secrets.token_hex(3)}'
+
+
+def resolve_executable(package: str, executable: str) -> Path:
+    """``<ament prefix of package>/lib/<package>/<executable>``, as ``ros2 run`` resolves it.
+
+    Raises
+    ------
+    GraphEpisodeError
+        The package is not in the ament index or has no such executable.
+    """
+    try:
+        prefix = Path(get_package_prefix(package))
+    except (PackageNotFoundError, ValueError):
+        raise GraphEpisodeError(
+            f'package {package} is not installed: run `make build` and `source install/setup.bash`'
+        ) from None
+    path = prefix / 'lib' / package / executable
+    if not (path.is_file() and os.access(path, os.X_OK)):
+        raise GraphEpisodeError(
+            f'executable {executable} of {package} not found at {path}: is it built '
+            f'(console_scripts of src/{package}/setup.py, then `make build`)?'
+        )
+    return path
+
+
+def parameter_argument(name: str, value: ParameterValue) -> str:
+    """``name:=value`` typed as the node declares it: 25.0 stays a double, a tuple is a list."""
+    if isinstance(value, tuple):
+        text = '[' + ', '.join(value) + ']'
+    elif isinstance(value, bool):
+        text = 'true' if value else 'false'
+    elif isinstance(value, int):
+        text = str(value)
+    elif isinstance(value, float):
+        if not math.isfinite(value):
+            raise ConfigError(f'parameter {name}: {value!r} is not a finite number')
+        text = repr(value)
+        mantissa, _, exponent = text.partition('e')
+        if exponent and '.' not in mantissa:
+            text = f'{mantissa}.0e{exponent}'  # 1e-05 would be read as a string
+    else:
+        text = str(value)
+    return f'{name}:={text}'
+
+
+def episode_launches(
+    request: EpisodeRequest, *, expected_state_subscribers: int
+) -> list[NodeLaunch]:
+    """The node processes of ``request``, plant first, recorder (if any) last."""
+    scenario = request.scenario
+    controller = CONTROLLER_NODES[request.controller]
+    plant = NodeLaunch(
+        PLANT_PACKAGE,
+        'plant',
+        'plant',
+        {
+            'surface': scenario.surface,
+            'road_class': scenario.road_class,
+            'seed': int(scenario.seed),
+            'initial_speed_kmh': float(scenario.initial_speed_kmh),
+            'lever_pressure_bar': float(scenario.lever_pressure_bar),
+            'lever_rise_time_s': float(scenario.lever_rise_time_s),
+            'stop_speed_kmh': float(scenario.stop_speed_kmh),
+            'max_duration_s': float(scenario.max_duration_s),
+            'mode': 'lockstep',
+            'lockstep_timeout_s': float(request.lockstep_timeout_s),
+            'autostart': False,
+            'wait_for_subscribers': expected_state_subscribers,
+            'exit_on_finish': True,
+        },
+        config_path(PLANT_PACKAGE, 'plant.params.yaml'),
+        subscribes=(VALVE_TOPIC,),
+        publishes=(STATE_TOPIC, CLOCK_TOPIC),
+    )
+    sensor = NodeLaunch(
+        PLANT_PACKAGE,
+        'wheel_speed_sensor',
+        'wheel_speed_sensor',
+        {'seed': int(scenario.seed)},
+        config_path(PLANT_PACKAGE, 'wheel_speed_sensor.params.yaml'),
+        subscribes=(STATE_TOPIC,),
+        publishes=(SPEED_TOPIC,),
+    )
+    actuator = NodeLaunch(
+        PLANT_PACKAGE,
+        'valve_actuator',
+        'valve_actuator',
+        {},
+        config_path(PLANT_PACKAGE, 'valve_actuator.params.yaml'),
+        subscribes=(COMMAND_TOPIC,),
+        publishes=(VALVE_TOPIC,),
+    )
+    parameters: dict[str, ParameterValue] = {'surface': scenario.surface}
+    if request.controller == 'cbm':
+        parameters.update({name: float(value) for name, value in request.gains.items()})
+    parameters.update(controller.parameters)
+    control = NodeLaunch(
+        CONTROLLER_PACKAGE,
+        controller.executable,
+        controller.executable,
+        parameters,
+        config_path(CONTROLLER_PACKAGE, CONTROLLER_PARAMS_FILE),
+        subscribes=controller.subscribes,
+        publishes=(COMMAND_TOPIC, STATUS_TOPIC),
+    )
+    launches = [plant, sensor, actuator, control]
+    if request.bag_path is not None:
+        launches.append(
+            NodeLaunch(
+                TUNER_PACKAGE,
+                'recorder',
+                'recorder',
+                {'output_path': str(request.bag_path), 'topics': RECORDED_TOPICS},
+                subscribes=RECORDED_TOPICS,
+            )
+        )
+    return launches
+
+
+def state_subscribers(request: EpisodeRequest) -> int:
+    """plant/state subscriptions the plant waits for: sensor, observer, recorder, controller."""
+    count = 2
+    if request.bag_path is not None:
+        count += 1
+    if STATE_TOPIC in CONTROLLER_NODES[request.controller].subscribes:
+        count += 1
+    return count
+
+
+class _NodeProcess:
+    """A running node process with its output in ``<log_dir>/<node>.log``."""
+
+    def __init__(self, launch: NodeLaunch, namespace: str, log_dir: Path) -> None:
+        self.launch = launch
+        self.log_path = log_dir / f'{launch.node_name}.log'
+        command = [str(resolve_executable(launch.package, launch.executable)), '--ros-args']
+        if launch.params_file is not None:
+            command += ['--params-file', str(launch.params_file)]
+        command += [
+            '-p', 'use_sim_time:=true',
+            '-r', f'__ns:={namespace}',
+            '-r', f'/clock:={namespace}/{CLOCK_TOPIC}',
+            '-r', f'/diagnostics:={namespace}/{DIAGNOSTICS_TOPIC}',
+        ]  # fmt: skip
+        for name, value in launch.parameters.items():
+            command += ['-p', parameter_argument(name, value)]
+        self.command = command
+        environment = dict(os.environ)
+        environment.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+        environment['RCUTILS_COLORIZED_OUTPUT'] = '0'
+        environment['ROS_LOG_DIR'] = str(log_dir / 'ros')
+        with self.log_path.open('wb') as output:
+            # a session of its own: a Ctrl-C of the terminal reaches the caller only, which then
+            # stops the processes in order (the recorder last, closing its bag)
+            self.popen = subprocess.Popen(
+                command,
+                stdin=subprocess.DEVNULL,
+                stdout=output,
+                stderr=subprocess.STDOUT,
+                env=environment,
+                start_new_session=True,
+            )
+
+    @property
+    def name(self) -> str:
+        """The node's name."""
+        return self.launch.node_name
+
+    def poll(self) -> int | None:
+        """Exit code, or None while running."""
+        return self.popen.poll()
+
+    def output_tail(self, lines: int = OUTPUT_TAIL_LINES) -> str:
+        """The last ``lines`` lines of the process's output, indented for an error message."""
+        try:
+            text = self.log_path.read_text(errors='replace')
+        except OSError:
+            return '    (no output)'
+        tail = text.strip().splitlines()[-lines:]
+        return '\n'.join(f'    {line}' for line in tail) or '    (no output)'
+
+    def died_message(self, what: str) -> str:
+        """Why the episode failed when this process exited early."""
+        return (
+            f'{self.name} ({self.launch.package} {self.launch.executable}) exited with code '
+            f'{self.poll()} {what}; last lines of its output ({self.log_path}):\n'
+            f'{self.output_tail()}'
+        )
+
+
+def _stop_processes(processes: list[_NodeProcess], sigint_timeout_s: float) -> None:
+    """SIGINT the processes, then SIGTERM and SIGKILL those still running after the timeouts."""
+    for sig, timeout_s in (
+        (signal.SIGINT, sigint_timeout_s),
+        (signal.SIGTERM, SIGTERM_TIMEOUT_S),
+        (signal.SIGKILL, SIGTERM_TIMEOUT_S),
+    ):
+        running = [p for p in processes if p.poll() is None]
+        if not running:
+            return
+        for process in running:
+            try:
+                process.popen.send_signal(sig)
+            except ProcessLookupError:
+                pass
+        deadline = time.monotonic() + timeout_s
+        for process in running:
+            try:
+                process.popen.wait(timeout=max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                pass
+
+
+class _Observer:
+    """The episode's observer node in a private rclpy context (see the module docstring)."""
+
+    def __init__(self, namespace: str, on_feedback: FeedbackCallback | None) -> None:
+        self.namespace = namespace
+        self._on_feedback = on_feedback
+        self.context = Context()
+        rclpy.init(args=[], context=self.context)
+        try:
+            self.node = Node(
+                'episode_observer',
+                namespace=namespace,
+                context=self.context,
+                start_parameter_services=False,
+                enable_rosout=False,
+            )
+            self.executor = EventsExecutor(context=self.context)
+            self.executor.add_node(self.node)
+        except BaseException:
+            self.context.try_shutdown()
+            raise
+        self.rows: list[tuple[float, ...]] = []
+        self.commands: dict[int, int] = {}
+        self.finished = False
+        self.finished_wall_s = math.nan
+        self._last_step = -1
+        self._last_feedback_s = -math.inf
+        self.node.create_subscription(
+            PlantState,
+            STATE_TOPIC,
+            self._on_state,
+            QoSProfile(depth=STATE_QUEUE_DEPTH, reliability=ReliabilityPolicy.BEST_EFFORT),
+        )
+        self.node.create_subscription(
+            ValveCommand, COMMAND_TOPIC, self._on_command, COMMAND_QUEUE_DEPTH
+        )
+        self.start_client = self.node.create_client(Trigger, 'plant/start')
+
+    def close(self) -> None:
+        """Destroy the node and shut the private context down."""
+        try:
+            self.executor.shutdown(timeout_sec=1.0)
+            self.node.destroy_node()
+        finally:
+            self.context.try_shutdown()
+
+    def spin(self, duration_s: float) -> None:
+        """Process callbacks for about ``duration_s`` of wall time."""
+        deadline = time.monotonic() + duration_s
+        while self.context.ok():
+            remaining = deadline - time.monotonic()
+            if remaining <= 0.0:
+                return
+            self.executor.spin_once(timeout_sec=min(SPIN_STEP_S, remaining))
+        raise GraphEpisodeError('interrupted: the observer context was shut down')
+
+    def missing_endpoints(self, launches: list[NodeLaunch]) -> list[str]:
+        """Publishers and subscriptions of ``launches`` not (yet) in the ROS graph."""
+        missing = []
+        for launch in launches:
+            wanted = [('subscription', topic) for topic in launch.subscribes]
+            wanted += [('publisher', topic) for topic in launch.publishes]
+            for kind, topic in wanted:
+                name = self.topic_name(topic)
+                if kind == 'subscription':
+                    infos = self.node.get_subscriptions_info_by_topic(name)
+                else:
+                    infos = self.node.get_publishers_info_by_topic(name)
+                if not any(
+                    (info.node_name, info.node_namespace) == (launch.node_name, self.namespace)
+                    for info in infos
+                ):
+                    missing.append(f'{launch.node_name} {kind} of {name}')
+        if not self.start_client.service_is_ready():
+            missing.append(f'service {self.namespace}/plant/start')
+        return missing
+
+    def topic_name(self, topic: str) -> str:
+        """Absolute name of ``topic`` in the episode's namespace."""
+        return f'{self.namespace}/{topic}'
+
+    def _on_state(self, message: PlantState) -> None:
+        step = message.step
+        if step <= self._last_step:
+            return  # a retransmit (or the finished state repeated)
+        self._last_step = step
+        stamp = message.header.stamp
+        time_s = stamp.sec + stamp.nanosec * 1e-9
+        self.rows.append(
+            (
+                step,
+                time_s,
+                message.position_m,
+                message.speed_mps,
+                message.wheel_speed_radps,
+                message.relaxed_slip,
+                message.caliper_pressure_bar,
+                message.longitudinal_force_n,
+                message.normal_force_n,
+                message.finished,
+            )
+        )
+        now = time.monotonic()
+        if message.finished:
+            self.finished = True
+            self.finished_wall_s = now
+        if self._on_feedback is not None and (
+            message.finished or now - self._last_feedback_s >= FEEDBACK_PERIOD_S
+        ):
+            self._last_feedback_s = now
+            self._on_feedback(time_s, message.speed_mps)
+
+    @property
+    def state_count(self) -> int:
+        """Plant states received so far (retransmits not counted)."""
+        return len(self.rows)
+
+    def _on_command(self, message: ValveCommand) -> None:
+        self.commands[message.step] = message.command
+
+    def trace(self) -> dict[str, np.ndarray]:
+        """The collected trace, one row per step received, with the valve command per step."""
+        columns = np.array(self.rows, dtype=float).reshape(-1, len(TRACE_FIELDS))
+        trace = {name: columns[:, c] for c, name in enumerate(TRACE_FIELDS)}
+        trace['step'] = trace['step'].astype(np.int64)
+        trace['finished'] = trace['finished'] > 0.5
+        command, commands = APPLY, []
+        for step in trace['step']:
+            command = self.commands.get(int(step), command)  # a missed one: the previous holds
+            commands.append(command)
+        trace['valve_command'] = np.array(commands, dtype=np.int64)
+        return trace
+
+
+def run_graph_episode(
+    request: EpisodeRequest,
+    *,
+    on_feedback: FeedbackCallback | None = None,
+    should_stop: Callable[[], bool] | None = None,
+) -> EpisodeResult:
+    """Run ``request`` on the node graph and return its KPIs and trace (module docstring).
+
+    Parameters
+    ----------
+    request : EpisodeRequest
+        The episode.
+    on_feedback : callable, optional
+        Called with ``(sim_time_s, speed_mps)`` as the episode runs (at most every
+        :data:`FEEDBACK_PERIOD_S` of wall time, and for the finished state).
+    should_stop : callable, optional
+        Polled while waiting; True stops the processes and raises :class:`EpisodeCancelledError`.
+
+    Raises
+    ------
+    GraphEpisodeError
+        The episode could not be run (the message says why).
+    """
+    started_s = time.monotonic()
+    deadline_s = started_s + request.overall_timeout_s
+    namespace = request.namespace or unique_namespace()
+    own_log_dir = request.log_dir is None
+    log_dir = Path(tempfile.mkdtemp(prefix='ebike_episode_')) if own_log_dir else request.log_dir
+    log_dir.mkdir(parents=True, exist_ok=True)
+    launches = episode_launches(request, expected_state_subscribers=state_subscribers(request))
+    for launch in launches:
+        resolve_executable(launch.package, launch.executable)
+    if request.bag_path is not None:
+        Path(request.bag_path).parent.mkdir(parents=True, exist_ok=True)
+    processes: list[_NodeProcess] = []
+    observer = _Observer(namespace, on_feedback)
+    succeeded = False
+    try:
+        for launch in launches:
+            processes.append(_NodeProcess(launch, namespace, log_dir))
+        runner = _EpisodeLoop(request, observer, processes, deadline_s, should_stop)
+        runner.connect()
+        start_wall_s = runner.start()
+        runner.follow()
+        plant = processes[0]
+        _stop_processes([plant], PLANT_EXIT_TIMEOUT_S)
+        trace = observer.trace()
+        succeeded = True
+    finally:
+        try:
+            _stop_processes(processes[:4], SIGINT_TIMEOUT_S)
+            _stop_processes(processes[4:], RECORDER_CLOSE_TIMEOUT_S)
+        finally:
+            observer.close()
+            if own_log_dir and succeeded:
+                shutil.rmtree(log_dir, ignore_errors=True)
+    recorder = processes[4:]
+    if recorder and recorder[0].poll() != 0:
+        raise GraphEpisodeError(recorder[0].died_message('while closing its bag'))
+    if trace['step'].size < 2:
+        raise GraphEpisodeError(
+            f'the observer received {trace["step"].size} plant state(s): too few for KPIs'
+        )
+    kpis = compute_kpis(
+        trace['time_s'],
+        trace['speed_mps'],
+        trace['position_m'],
+        trace['slip'],
+        trace['caliper_pressure_bar'],
+        trace['fx_n'],
+        trace['fz_n'],
+        trace['valve_command'],
+        stop_speed_mps=request.scenario.stop_speed_mps,
+        window_s=request.window_s,
+    )
+    steps = trace['step']
+    return EpisodeResult(
+        kpis=kpis,
+        trace=trace,
+        bag_path=Path(request.bag_path) if request.bag_path is not None else None,
+        namespace=namespace,
+        wall_time_s=observer.finished_wall_s - start_wall_s,
+        total_wall_time_s=time.monotonic() - started_s,
+        missing_states=int(steps[-1] - steps[0] + 1 - steps.size),
+    )
+
+
+class _EpisodeLoop:
+    """The waiting steps of :func:`run_graph_episode`, each bounded and checking the processes."""
+
+    def __init__(
+        self,
+        request: EpisodeRequest,
+        observer: _Observer,
+        processes: list[_NodeProcess],
+        deadline_s: float,
+        should_stop: Callable[[], bool] | None,
+    ) -> None:
+        self.request = request
+        self.observer = observer
+        self.processes = processes
+        self.deadline_s = deadline_s
+        self.should_stop = should_stop
+
+    def _check(self, phase: str) -> None:
+        """Raise if the caller cancelled, a process died, or the overall deadline passed."""
+        if self.should_stop is not None and self.should_stop():
+            raise EpisodeCancelledError(f'episode cancelled while {phase}')
+        plant = self.processes[0]
+        if plant.poll() == 0 and not self.observer.finished:
+            self.observer.spin(FINAL_STATE_GRACE_S)  # its last states may still be queued here
+        if plant.poll() is not None and not self.observer.finished:
+            if plant.poll() == 0:
+                raise GraphEpisodeError(
+                    f'the plant finished, but none of its finished states reached the observer '
+                    f'({self.observer.state_count} states received); its output '
+                    f'({plant.log_path}):\n{plant.output_tail()}'
+                )
+            if 'lock-step timeout' in plant.output_tail():
+                raise GraphEpisodeError(plant.died_message(f'on a lock-step timeout while {phase}'))
+            raise GraphEpisodeError(plant.died_message(f'while {phase}'))
+        for process in self.processes[1:]:
+            if process.poll() is not None:
+                raise GraphEpisodeError(process.died_message(f'while {phase}'))
+        if time.monotonic() > self.deadline_s:
+            raise GraphEpisodeError(
+                f'wall-clock timeout of {self.request.overall_timeout_s:.0f} s while {phase} '
+                f'(namespace {self.observer.namespace})'
+            )
+
+    def connect(self) -> None:
+        """Wait until every endpoint of the graph is there (or the start-up timeout passes)."""
+        launches = [process.launch for process in self.processes]
+        limit_s = min(self.deadline_s, time.monotonic() + self.request.startup_timeout_s)
+        while True:
+            self._check('starting the nodes')
+            missing = self.observer.missing_endpoints(launches)
+            if not missing:
+                return
+            if time.monotonic() > limit_s:
+                raise GraphEpisodeError(
+                    f'the graph did not connect within {self.request.startup_timeout_s:.0f} s; '
+                    f'missing: {", ".join(missing)}'
+                )
+            self.observer.spin(POLL_PERIOD_S)
+
+    def start(self) -> float:
+        """Call the plant's ``~/start``; returns the wall-clock time it answered."""
+        future = self.observer.start_client.call_async(Trigger.Request())
+        while not future.done():
+            self._check('starting the episode')
+            self.observer.spin(POLL_PERIOD_S)
+        response = future.result()
+        if not response.success:
+            raise GraphEpisodeError(f'the plant refused to start: {response.message}')
+        return time.monotonic()
+
+    def follow(self) -> None:
+        """Spin until the plant's finished state has been received."""
+        while not self.observer.finished:
+            self._check('running the episode')
+            self.observer.spin(POLL_PERIOD_S)

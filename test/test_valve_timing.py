@@ -62,14 +62,21 @@ def test_hold_command_closes_only_the_hold_valve(params):
 
 def test_switching_rate_limit(params):
     # RELEASE at 0 ms (release opens at 1 ms, hold closes at 3 ms), APPLY already at 5 ms: each
-    # valve may change back only 20 ms after its last change took effect
+    # valve may start its next change only 20 ms after it started the last one
     commands = [vt.COMMAND_RELEASE] * 5 + [vt.COMMAND_APPLY] * 40
     states, row = run(commands, params.as_array())
     hold, release = states[:, 0], states[:, 1]
-    assert release[1] and release[20] and not release[21]
-    assert not hold[3] and not hold[22] and hold[23]
+    assert release[1] and release[19] and not release[20]  # closing takes 0 ms
+    assert not hold[3] and not hold[19] and hold[20]  # opening takes 0 ms
     assert row[vt.V_REFUSED_COUNT] > 0  # the early APPLY was held back
     assert row[vt.V_SWITCH_COUNT] == 4
+
+
+def delays(params: vt.ValveParams, column: int) -> tuple[float, float]:
+    """(opening, closing) delay of the hold (0) or release (1) valve."""
+    if column == 0:
+        return params.hold_open_delay_s, params.hold_close_delay_s
+    return params.release_open_delay_s, params.release_close_delay_s
 
 
 def test_random_commands_respect_every_limit(params):
@@ -80,8 +87,13 @@ def test_random_commands_respect_every_limit(params):
     for column in (0, 1):
         times = change_times(states, column)
         assert times.size > 20
-        # no valve changes state twice within 1 / f = 20 ms, whatever its two delays are
-        assert np.diff(times).min() >= interval - 1e-9, f'valve {column}'
+        # each change took effect its delay after it started; starts are >= 1 / f = 20 ms apart
+        opening, closing = delays(params, column)
+        now_open = states[np.round(times / PERIOD_S).astype(int), column]
+        starts = times - np.where(now_open, opening, closing)
+        assert np.diff(starts).min() >= interval - 1e-9, f'valve {column}'
+        # so two state changes are never closer than 20 ms less the difference of the delays
+        assert np.diff(times).min() >= interval - abs(opening - closing) - 1e-9
     assert row[vt.V_SWITCH_COUNT] == sum(change_times(states, c).size for c in (0, 1))
 
 

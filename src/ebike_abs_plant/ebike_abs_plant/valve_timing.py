@@ -13,11 +13,9 @@ RELEASE   closed      open
 
 Each valve then changes state within two limits:
 
-* switching rate: a valve changes state at most ``max_switch_rate_hz`` times per second: a change
-  starts no sooner than ``1 / max_switch_rate_hz`` after the previous one started, and takes
-  effect no sooner than that after the previous one took effect (50 Hz: 20 ms; the second
-  condition matters when the two directions have different delays, e.g. the hold valve's 3 ms
-  close and 0 ms open); a request that comes sooner waits (and is counted as refused);
+* switching rate: a valve changes state at most ``max_switch_rate_hz`` times per second, i.e. a
+  change starts no sooner than ``1 / max_switch_rate_hz`` after the previous one started (50 Hz:
+  20 ms); a request that comes sooner waits (and is counted as refused);
 * switching delay: a change takes effect ``delay`` after it starts (hold valve closes in 3 ms,
   release valve opens in 1 ms; the opposite moves have their own, by default 0).
 
@@ -121,12 +119,7 @@ def _update_valve(
 ):
     """Move one valve toward ``wanted`` (1.0 open / 0.0 closed) under the timing limits."""
     if row[pending_col] < 0.0 and wanted != row[open_col]:
-        interval = params[VP_MIN_INTERVAL_S]
-        takes_effect_s = time_s + (open_delay_s if wanted > 0.5 else close_delay_s)
-        if (
-            time_s - row[start_col] + _TIME_EPS_S >= interval
-            and takes_effect_s - row[switched_col] + _TIME_EPS_S >= interval
-        ):
+        if time_s - row[start_col] + _TIME_EPS_S >= params[VP_MIN_INTERVAL_S]:
             row[pending_col] = wanted
             row[start_col] = time_s
         else:

@@ -260,9 +260,12 @@ def test_step_halving_converges_near_the_peak(models, surface):
     # replaying one recorded sequence measures the integration error alone
     substeps = models.simulation.substeps(surface)
     recorded = brake(
-        models, surface, road_class='A', substeps=4 * substeps,
+        models,
+        surface,
+        road_class='A',
+        substeps=4 * substeps,
         pattern=near_peak_pattern(models, surface),
-    )  # fmt: skip
+    )
     assert vt.COMMAND_RELEASE in recorded.commands
     runs = [
         brake(models, surface, road_class='A', substeps=n, pattern=replay(recorded.commands))

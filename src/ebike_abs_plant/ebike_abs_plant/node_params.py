@@ -218,8 +218,10 @@ def refuse(reason: str) -> SetParametersResult:
 def make_executor(context: Context | None = None) -> Executor:
     """The executor the nodes spin in: ``$EBIKE_ABS_EXECUTOR`` (``events`` by default).
 
-    ``events`` is :class:`rclpy.experimental.EventsExecutor` (several times faster per message
-    than ``single_threaded``, :class:`rclpy.executors.SingleThreadedExecutor`).
+    ``events`` is :class:`rclpy.experimental.EventsExecutor`, 2.2x faster per lock-step period
+    of the plant graph than ``single_threaded`` (:class:`rclpy.executors.SingleThreadedExecutor`,
+    bench/bench_plant.py); timers on the steady clock and on ``/clock`` (use_sim_time) fire on
+    time in it (test_plant_nodes.py).
     """
     kind = os.environ.get(EXECUTOR_ENV, 'events')
     if kind == 'events':

@@ -1,0 +1,221 @@
+"""Benchmark of the plant (not a test: prints numbers measured in one run).
+
+* episodes per second of the vectorised core (:func:`bike_dynamics.advance`) for N = 1, 50 and
+  500 wet 25 -> 8 km/h stops without ABS (road class A, one seed per episode);
+* the substep convergence table per surface: braking distance against integration steps per
+  control period, relative to 8x the configured count (``config/simulation.yaml``);
+* the real-time factor of the three-node graph (plant, wheel_speed_sensor, valve_actuator as
+  separate processes, an APPLY controller in this process) in lock-step, with the
+  EventsExecutor and with the SingleThreadedExecutor.
+
+Run: ``make bench`` or ``python bench/bench_plant.py`` in a sourced workspace.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import rclpy
+from rclpy.context import Context
+from rclpy.node import Node
+from rclpy.qos import qos_profile_sensor_data
+
+from ebike_abs_msgs.msg import PlantState, ValveCommand, WheelSpeed
+from ebike_abs_plant import bike_dynamics as bd
+from ebike_abs_plant.node_params import EXECUTOR_ENV, make_executor, stamp_seconds
+from ebike_abs_plant.parameters import load_bike_params
+from ebike_abs_plant.road import generate_profile, load_road_config
+from ebike_abs_plant.scenario import KMH_PER_MPS, lever_pressure_at, load_simulation_settings
+from ebike_abs_plant.tyre import SURFACES, load_tyre_table
+from ebike_abs_plant.valve_timing import COMMAND_APPLY
+
+os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+
+BIKE = load_bike_params()
+TYRES = load_tyre_table()
+ROAD, ROAD_PSD = load_road_config()
+SIMULATION = load_simulation_settings()
+PERIOD_S = SIMULATION.control_period_s
+
+
+def stop_distances(surface: str, count: int, substeps: int, road_class: str = 'A') -> np.ndarray:
+    """Braking distances [m] of ``count`` no-ABS stops (seeds 0..count-1), all advanced together
+    by the vectorised core; the stop-speed crossing is interpolated within the last period."""
+    scenario = SIMULATION.default_scenario.with_changes(surface=surface, road_class=road_class)
+    state = bd.initial_state(
+        np.full(count, scenario.initial_speed_mps), BIKE.vehicle.wheel_radius_m
+    )
+    outputs = np.zeros((count, bd.OUTPUT_COUNT))
+    tyres = np.tile(TYRES[surface].as_array(), (count, 1))
+    roads = np.stack([generate_profile(road_class, seed, ROAD, ROAD_PSD) for seed in range(count)])
+    params = BIKE.as_array()
+    hold, release = np.ones(count, dtype=bool), np.zeros(count, dtype=bool)
+    active = np.ones(count, dtype=bool)
+    distance = np.zeros(count)
+    stop_mps = scenario.stop_speed_mps
+    max_steps = math.ceil(scenario.max_duration_s / PERIOD_S - 1e-9)
+    for k in range(max_steps):
+        lever = np.full(count, lever_pressure_at(k * PERIOD_S, scenario.lever_pressure_bar, 0.0))
+        before = state[:, [bd.S_POSITION, bd.S_SPEED]].copy()
+        bd.advance(
+            state, outputs, active, lever, hold, release, tyres, roads, ROAD.spacing_m, params,
+            PERIOD_S, substeps,
+        )  # fmt: skip
+        done = active & (state[:, bd.S_SPEED] <= stop_mps)
+        fraction = (before[done, 1] - stop_mps) / (before[done, 1] - state[done, bd.S_SPEED])
+        distance[done] = before[done, 0] + fraction * (state[done, bd.S_POSITION] - before[done, 0])
+        active &= ~done
+        if not active.any():
+            break
+    distance[active] = state[active, bd.S_POSITION]
+    return distance
+
+
+def bench_episodes_per_second() -> None:
+    print('vectorised core, wet 25 -> 8 km/h stops without ABS, road A:')
+    substeps = SIMULATION.substeps('wet')
+    stop_distances('wet', 2, substeps)  # compile
+    for count in (1, 50, 500):
+        repeats = 3 if count < 500 else 1
+        best = math.inf
+        for _ in range(repeats):
+            started = time.perf_counter()
+            distances = stop_distances('wet', count, substeps)
+            best = min(best, time.perf_counter() - started)
+        print(
+            f'  N = {count:4d}: {best:7.3f} s, {count / best:8.1f} episodes/s '
+            f'(mean distance {distances.mean():.3f} m)'
+        )
+
+
+def bench_convergence() -> None:
+    print('substep convergence (no ABS, road A, seed 0): distance and change vs 8x configured')
+    for surface in SURFACES:
+        configured = SIMULATION.substeps(surface)
+        reference = stop_distances(surface, 1, 8 * configured)[0]
+        counts = sorted({1, 2, 4, configured, 2 * configured})
+        cells = []
+        for count in counts:
+            distance = stop_distances(surface, 1, count)[0]
+            mark = '*' if count == configured else ''
+            cells.append(f'{count}{mark}: {distance:.4f} m ({(distance / reference - 1):+.4%})')
+        print(f'  {surface:4s} (8x = {8 * configured}: {reference:.4f} m) ' + ', '.join(cells))
+    print('  (* = substeps_per_period of config/simulation.yaml)')
+
+
+class ApplyController:
+    """Answers every WheelSpeed with APPLY; times the episode from state 0 to the finished one."""
+
+    def __init__(self, context: Context, namespace: str) -> None:
+        self.node = Node('bench_apply_controller', namespace=namespace, context=context)
+        self.publisher = self.node.create_publisher(ValveCommand, 'abs/valve_command', 10)
+        self.node.create_subscription(
+            WheelSpeed, 'wheel/speed', self._answer, qos_profile_sensor_data
+        )
+        self.node.create_subscription(
+            PlantState, 'plant/state', self._observe, qos_profile_sensor_data
+        )
+        self.first_s: float | None = None
+        self.final: PlantState | None = None
+        self.final_s = 0.0
+
+    def _answer(self, sample: WheelSpeed) -> None:
+        self.publisher.publish(
+            ValveCommand(header=sample.header, step=sample.step, command=COMMAND_APPLY)
+        )
+
+    def _observe(self, state: PlantState) -> None:
+        if self.first_s is None:
+            self.first_s = time.perf_counter()
+        if state.finished and self.final is None:
+            self.final = state
+            self.final_s = time.perf_counter()
+
+
+def graph_run(surface: str, executor_kind: str, run: int) -> tuple[float, float, float]:
+    """(simulated s, wall s from state 0 to the finished state, braking distance m)."""
+    namespace = f'/bench{os.getpid()}_{run}'
+    env = {**os.environ, EXECUTOR_ENV: executor_kind, 'PYTHONUNBUFFERED': '1'}
+    remaps = ['-r', f'__ns:={namespace}', '-r', f'/clock:={namespace}/clock']
+    nodes = [
+        ('wheel_speed_sensor_node', ['use_sim_time:=true']),
+        ('valve_actuator_node', ['use_sim_time:=true']),
+        ('plant_node', [f'surface:={surface}', 'wait_for_subscribers:=2', 'exit_on_finish:=true']),
+    ]
+    context = Context()
+    rclpy.init(context=context)
+    os.environ[EXECUTOR_ENV] = executor_kind
+    executor = make_executor(context)
+    controller = ApplyController(context, namespace)
+    executor.add_node(controller.node)
+    processes = []
+    logs = tempfile.TemporaryDirectory()
+    try:
+        for module, params in nodes:
+            command = [sys.executable, '-m', f'ebike_abs_plant.{module}', '--ros-args', *remaps]
+            for param in params:
+                command += ['-p', param]
+            with (Path(logs.name) / f'{module}.log').open('w') as log:
+                processes.append(subprocess.Popen(command, env=env, stdout=log, stderr=log))
+        deadline = time.monotonic() + 300.0
+        while controller.final is None and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.1)
+        if controller.final is None:
+            raise RuntimeError(f'{surface} episode did not finish; logs in {logs.name}')
+        final = controller.final
+        return (
+            stamp_seconds(final.header.stamp),
+            controller.final_s - controller.first_s,
+            final.position_m,
+        )
+    finally:
+        for process in processes:
+            if process.poll() is None:
+                process.send_signal(signal.SIGINT)
+        for process in processes:
+            try:
+                process.wait(timeout=10.0)
+            except subprocess.TimeoutExpired:
+                process.kill()
+        executor.remove_node(controller.node)
+        controller.node.destroy_node()
+        context.try_shutdown()
+        logs.cleanup()
+
+
+def bench_graph() -> None:
+    print('three-node graph in lock-step (separate processes, APPLY controller in-process):')
+    run = 0
+    for executor_kind in ('events', 'single_threaded'):
+        for surface in ('wet', 'ice'):
+            simulated_s, wall_s, distance = graph_run(surface, executor_kind, run)
+            run += 1
+            steps = round(simulated_s / PERIOD_S)
+            print(
+                f'  {executor_kind:15s} {surface:4s}: {steps:6d} periods in {wall_s:6.2f} s wall, '
+                f'real-time factor {simulated_s / wall_s:5.2f}, {1e3 * wall_s / steps:.3f} ms per '
+                f'period, distance {distance:.4f} m'
+            )
+
+
+def main() -> None:
+    print(
+        f'control period {PERIOD_S} s, stop {SIMULATION.default_scenario.initial_speed_kmh} -> '
+        f'{SIMULATION.default_scenario.stop_speed_kmh} km/h '
+        f'({SIMULATION.default_scenario.stop_speed_mps * KMH_PER_MPS:.1f})'
+    )
+    bench_episodes_per_second()
+    bench_convergence()
+    bench_graph()
+
+
+if __name__ == '__main__':
+    main()

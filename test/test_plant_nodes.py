@@ -1,0 +1,544 @@
+"""In-process tests of the ``plant``, ``wheel_speed_sensor`` and ``valve_actuator`` nodes.
+
+Real rclpy and real interfaces in a private context (conftest ``ros_context``); the test's own
+node plays the rest of the graph. Best-effort messages can be lost even on loopback, so every
+request is re-sent until answered: the nodes under test must treat a re-sent step idempotently.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+
+import numpy as np
+import pytest
+from rclpy.clock import Clock as SteadyClock
+from rclpy.clock import ClockType
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from rosgraph_msgs.msg import Clock
+from std_msgs.msg import Float64
+from std_srvs.srv import Trigger
+
+from ebike_abs_msgs.msg import PlantState, ValveCommand, ValveState, WheelSpeed
+from ebike_abs_plant import bike_dynamics as bd
+from ebike_abs_plant import valve_timing as vt
+from ebike_abs_plant.config import ConfigError
+from ebike_abs_plant.node_params import (
+    StepKind,
+    classify_step,
+    make_executor,
+    seconds_stamp,
+    spin,
+    stamp_seconds,
+)
+from ebike_abs_plant.plant_node import (
+    EXIT_LOCKSTEP_TIMEOUT,
+    Phase,
+    PlantEpisode,
+    PlantModels,
+    PlantNode,
+)
+from ebike_abs_plant.valve_actuator_node import ValveActuatorNode
+from ebike_abs_plant.wheel_speed_sensor import initial_sensor_state, sample_sensor
+from ebike_abs_plant.wheel_speed_sensor_node import WheelSpeedSensorNode
+from ros_helpers import assert_messages_equal, private_context, spin_until, wait_for_match
+
+PERIOD_S = 0.001
+TIMEOUT_S = 10.0
+RESEND_S = 0.2
+
+
+@pytest.fixture
+def add_node(ros_executor):
+    """Add a node under test to the executor; destroy it after the test."""
+    nodes = []
+
+    def add(node):
+        nodes.append(node)
+        ros_executor.add_node(node)
+        return node
+
+    yield add
+    for node in nodes:
+        ros_executor.remove_node(node)
+        node.destroy_node()
+
+
+def overrides(**values) -> list[Parameter]:
+    return [Parameter(name, value=value) for name, value in values.items()]
+
+
+def request(executor, publish, answered, what: str) -> None:
+    """``publish()`` until ``answered()`` (a lost best-effort message is simply re-sent)."""
+    deadline = time.monotonic() + TIMEOUT_S
+    while time.monotonic() < deadline:
+        publish()
+        if spin_until(executor, answered, RESEND_S):
+            return
+    raise AssertionError(f'no answer to {what} within {TIMEOUT_S} s')
+
+
+def spin_for(executor, duration_s: float) -> None:
+    spin_until(executor, lambda: False, duration_s)
+
+
+# ---------------------------------------------------------------- parameters
+
+
+def test_classify_step():
+    assert classify_step(0, None) is StepKind.RESET
+    assert classify_step(7, None) is StepKind.RESET
+    assert classify_step(4, 4) is StepKind.REPEAT
+    assert classify_step(0, 0) is StepKind.REPEAT
+    assert classify_step(0, 9) is StepKind.RESET
+    assert classify_step(3, 9) is StepKind.STALE
+    assert classify_step(10, 9) is StepKind.NEW
+
+
+def test_stamps_round_trip():
+    assert stamp_seconds(seconds_stamp(12.345678901)) == pytest.approx(12.345678901, abs=1e-9)
+    assert seconds_stamp(-math.inf).sec == 0 and seconds_stamp(-math.inf).nanosec == 0
+
+
+@pytest.mark.parametrize(
+    ('node_type', 'values', 'message'),
+    [
+        (PlantNode, {'initial_speed_kmh': 130.0}, r'initial_speed_kmh = 130.0 is out of its range'),
+        (PlantNode, {'surface': 'mud'}, r"surface = 'mud' is not one of"),
+        (PlantNode, {'road_class': 'Z'}, r"road_class = 'Z' is not one of"),
+        (PlantNode, {'lever_pressure_bar': 70}, r'lever_pressure_bar: .*decimal point'),
+        (PlantNode, {'seed': -1}, r'seed = -1 is out of its range \[0, 2147483647\]'),
+        (PlantNode, {'retransmit_period_s': 0.0}, r'retransmit_period_s = 0.0 is out of'),
+        (PlantNode, {'stop_speed_kmh': 30.0}, r'stop_speed_kmh 30.0 must be below'),
+        (PlantNode, {'mode': 'realtime', 'use_sim_time': True}, r'use_sim_time false'),
+        (WheelSpeedSensorNode, {'teeth_per_revolution': 0}, r'teeth_per_revolution = 0 is out'),
+        (WheelSpeedSensorNode, {'mode': 'optical'}, r"mode = 'optical' is not one of"),
+        (WheelSpeedSensorNode, {'latency_s': 0.5}, r'latency_s 0.5 exceeds 32 sample periods'),
+        (ValveActuatorNode, {'max_switch_rate_hz': 0.0}, r'max_switch_rate_hz: 0.0 must be'),
+        (ValveActuatorNode, {'hold_close_delay_s': 2.0}, r'hold_close_delay_s = 2.0 is out'),
+    ],
+)
+def test_bad_parameter_at_declaration_fails_clearly(ros_context, node_type, values, message):
+    with pytest.raises(ConfigError, match=message):
+        node_type(context=ros_context, parameter_overrides=overrides(**values))
+
+
+def test_ranges_are_declared(ros_context, add_node):
+    plant = add_node(PlantNode(context=ros_context, parameter_overrides=overrides(autostart=False)))
+    descriptor = plant.describe_parameter('initial_speed_kmh')
+    assert descriptor.floating_point_range[0].from_value == 0.0
+    assert descriptor.floating_point_range[0].to_value == 120.0
+    assert 'dry, wet, snow, ice' in plant.describe_parameter('surface').description
+    assert plant.describe_parameter('seed').integer_range[0].to_value == 2**31 - 1
+    sensor = add_node(WheelSpeedSensorNode(context=ros_context))
+    assert sensor.describe_parameter('teeth_per_revolution').integer_range[0].from_value == 1
+    # defaults are those of config/ (simulation.yaml, sensor.yaml, valves.yaml)
+    models = PlantModels.load()
+    default = models.simulation.default_scenario
+    assert plant.get_parameter('surface').value == default.surface
+    assert plant.get_parameter('initial_speed_kmh').value == default.initial_speed_kmh
+    actuator = add_node(ValveActuatorNode(context=ros_context))
+    assert actuator.get_parameter('max_switch_rate_hz').value == 50.0
+
+
+# ---------------------------------------------------------------- plant
+
+
+class PlantPeer:
+    """The rest of the graph as seen by the plant: records states and clock, sends valve states."""
+
+    def __init__(self, make_node, executor):
+        self.executor = executor
+        self.node = make_node('plant_peer')
+        self.states: list[PlantState] = []
+        self.clock: list[Clock] = []
+        self.node.create_subscription(
+            PlantState, 'plant/state', self.states.append, qos_profile_sensor_data
+        )
+        self.node.create_subscription(Clock, '/clock', self.clock.append, 10)
+        self.valves = self.node.create_publisher(ValveState, 'abs/valve_state', 10)
+        lever_qos = QoSProfile(
+            depth=1,
+            reliability=ReliabilityPolicy.RELIABLE,
+            durability=DurabilityPolicy.TRANSIENT_LOCAL,
+        )
+        self.lever = self.node.create_publisher(Float64, 'brake/lever_pressure', lever_qos)
+
+    def wait_state(self, step: int) -> PlantState:
+        assert spin_until(
+            self.executor, lambda: any(s.step == step for s in self.states), TIMEOUT_S
+        ), f'no plant state {step}; got steps {sorted({s.step for s in self.states})}'
+        return next(s for s in self.states if s.step == step)
+
+    def answer(self, step: int, hold_open: bool = True, release_open: bool = False) -> PlantState:
+        """Send the ValveState of ``step`` and return the plant's next state."""
+        message = ValveState(step=step, hold_valve_open=hold_open, release_valve_open=release_open)
+        request(
+            self.executor,
+            lambda: self.valves.publish(message),
+            lambda: any(s.step == step + 1 for s in self.states),
+            f'valve state {step}',
+        )
+        return self.wait_state(step + 1)
+
+
+def test_plant_publishes_clock_and_state_and_waits_for_the_valve_state(
+    ros_context, ros_executor, make_node, add_node
+):
+    peer = PlantPeer(make_node, ros_executor)
+    plant = add_node(
+        PlantNode(
+            context=ros_context,
+            parameter_overrides=overrides(
+                surface='dry',
+                road_class='A',
+                seed=4,
+                retransmit_period_s=0.05,
+                time_offset_s=2.5,
+            ),
+        )
+    )
+    first = peer.wait_state(0)
+    assert first.header.stamp.sec == 2 and first.header.stamp.nanosec == 500_000_000
+    assert first.speed_mps == pytest.approx(25.0 / 3.6)
+    # eq. 2.15 with the suspension at its flat-road rest: the class-A road is under the tyre
+    assert first.normal_force_n == pytest.approx(399.84 + 1e5 * first.road_height_m)
+    assert first.road_height_m != 0.0
+    assert not first.finished and first.hold_valve_open and not first.release_valve_open
+    assert spin_until(ros_executor, lambda: len(peer.clock) > 0, TIMEOUT_S)
+    assert peer.clock[0].clock == first.header.stamp
+    assert wait_for_match(ros_executor, peer.valves)
+
+    # without a ValveState the plant re-sends state 0 (wall clock) and does not advance
+    spin_for(ros_executor, 0.4)
+    assert len(peer.states) >= 3 and {s.step for s in peer.states} == {0}
+    assert {stamp_seconds(c.clock) for c in peer.clock} == {2.5}
+    # an answer to another step does not count
+    peer.valves.publish(ValveState(step=5, hold_valve_open=True))
+    spin_for(ros_executor, 0.2)
+    assert plant.episode.step == 0
+
+    second = peer.answer(0)
+    assert stamp_seconds(second.header.stamp) == pytest.approx(2.501, abs=1e-12)
+    assert spin_until(ros_executor, lambda: stamp_seconds(peer.clock[-1].clock) > 2.5005, TIMEOUT_S)
+    # the very state the core gives for one period of APPLY at 70 bar
+    models = PlantModels.load()
+    reference = PlantEpisode(plant.episode.scenario, models, 70.0)
+    reference.advance(True, False)
+    expected = reference.message(second.header.stamp)
+    assert_messages_equal(expected, second)
+    assert second.caliper_pressure_bar == pytest.approx(0.11)
+
+    third = peer.answer(1, hold_open=False, release_open=True)
+    assert third.release_valve_open and not third.hold_valve_open
+    assert third.caliper_pressure_bar == 0.0
+
+    # scenario parameters are refused while the episode runs, with the reason
+    result = plant.set_parameters([Parameter('surface', value='ice')])[0]
+    assert not result.successful and 'running' in result.reason and 'surface' in result.reason
+    assert plant.get_parameter('surface').value == 'dry'
+
+
+def test_lever_topic_replaces_the_target(ros_context, ros_executor, make_node, add_node):
+    peer = PlantPeer(make_node, ros_executor)
+    plant = add_node(PlantNode(context=ros_context))
+    peer.wait_state(0)
+    assert wait_for_match(ros_executor, peer.lever)
+    peer.lever.publish(Float64(data=-5.0))  # refused: outside [0, 300] bar
+    peer.lever.publish(Float64(data=30.0))
+    assert spin_until(ros_executor, lambda: plant.episode.lever_target_bar == 30.0, TIMEOUT_S), (
+        'lever pressure not taken'
+    )
+    state = peer.answer(0)
+    assert state.lever_pressure_bar == 30.0
+
+
+def test_episode_finishes_and_restarts(ros_context, ros_executor, make_node, add_node):
+    peer = PlantPeer(make_node, ros_executor)
+    plant = add_node(
+        PlantNode(
+            context=ros_context,
+            parameter_overrides=overrides(autostart=False, max_duration_s=0.01),
+        )
+    )
+    client = peer.node.create_client(Trigger, 'plant/start')
+    assert client.wait_for_service(timeout_sec=TIMEOUT_S)
+
+    def start() -> Trigger.Response:
+        future = client.call_async(Trigger.Request())
+        assert spin_until(ros_executor, future.done, TIMEOUT_S)
+        return future.result()
+
+    spin_for(ros_executor, 0.2)
+    assert plant.phase is Phase.IDLE and not peer.states
+    assert start().success
+    for step in range(10):
+        peer.wait_state(step)
+        peer.answer(step)
+    final = peer.wait_state(10)
+    assert final.finished and stamp_seconds(final.header.stamp) == pytest.approx(0.01)
+    assert spin_until(ros_executor, lambda: plant.phase is Phase.IDLE, TIMEOUT_S)
+    finished = [s for s in peer.states if s.finished]
+    assert 1 <= len(finished) <= 3 and all(s.step == 10 for s in finished)
+    # between episodes the scenario can change
+    assert plant.set_parameters([Parameter('surface', value='snow')])[0].successful
+    refused = plant.set_parameters([Parameter('stop_speed_kmh', value=40.0)])[0]
+    assert not refused.successful and 'stop_speed_kmh 40.0 must be below' in refused.reason
+    peer.states.clear()
+    assert start().success
+    peer.wait_state(0)
+    assert plant.episode.scenario.surface == 'snow'
+    response = start()
+    assert not response.success and 'running' in response.message
+
+
+def test_lockstep_timeout_fails_loudly():
+    with private_context() as context:
+        executor = SingleThreadedExecutor(context=context)
+        plant = PlantNode(
+            context=context,
+            parameter_overrides=overrides(lockstep_timeout_s=0.3, wait_for_subscribers=0),
+        )
+        executor.add_node(plant)
+        started = time.monotonic()
+        assert spin_until(executor, lambda: not context.ok(), TIMEOUT_S)
+        assert time.monotonic() - started >= 0.3
+        assert plant.phase is Phase.FAILED and plant.exit_code == EXIT_LOCKSTEP_TIMEOUT
+        assert plant.episode.step == 0
+        executor.remove_node(plant)
+        plant.destroy_node()
+
+
+def test_realtime_mode_runs_on_the_wall_clock(ros_context, ros_executor, make_node, add_node):
+    peer = PlantPeer(make_node, ros_executor)
+    add_node(
+        PlantNode(
+            context=ros_context, parameter_overrides=overrides(mode='realtime', surface='dry')
+        )
+    )
+    peer.wait_state(0)
+    spin_for(ros_executor, 0.5)
+    steps = [s.step for s in peer.states]
+    assert max(steps) > 20 and steps == sorted(steps)  # no handshake: it just goes
+    stamps = [stamp_seconds(s.header.stamp) for s in peer.states]
+    assert abs(stamps[-1] - time.time()) < 5.0 and stamps == sorted(stamps)
+    assert not peer.clock  # real time: the plant owns no clock
+
+
+# ---------------------------------------------------------------- wheel_speed_sensor
+
+
+class SensorPeer:
+    def __init__(self, make_node, executor):
+        self.executor = executor
+        self.node = make_node('sensor_peer')
+        self.samples: list[WheelSpeed] = []
+        self.node.create_subscription(
+            WheelSpeed, 'wheel/speed', self.samples.append, qos_profile_sensor_data
+        )
+        self.states = self.node.create_publisher(PlantState, 'plant/state', qos_profile_sensor_data)
+
+    def send(self, step: int, speed_radps: float, angle_rad: float) -> WheelSpeed:
+        state = PlantState(step=step, wheel_speed_radps=speed_radps, wheel_angle_rad=angle_rad)
+        state.header.stamp = seconds_stamp(step * PERIOD_S)
+        count = len(self.samples)
+        request(
+            self.executor,
+            lambda: self.states.publish(state),
+            lambda: any(s.step == step for s in self.samples[count:]),
+            f'plant state {step}',
+        )
+        return next(s for s in self.samples[count:] if s.step == step)
+
+
+def test_sensor_is_idempotent_and_resets(ros_context, ros_executor, make_node, add_node):
+    settings = {'mode': 'tone_wheel', 'edge_timer_resolution_s': 1e-6}
+    peer = SensorPeer(make_node, ros_executor)
+    sensor = add_node(
+        WheelSpeedSensorNode(context=ros_context, parameter_overrides=overrides(**settings))
+    )
+    assert wait_for_match(ros_executor, peer.states)
+    speed = 30.0
+    replies = [peer.send(k, speed, speed * k * PERIOD_S) for k in range(40)]
+    assert not replies[0].valid and replies[-1].valid
+    assert replies[-1].teeth_per_revolution == 48 and replies[-1].edge_count > 2
+    assert replies[-1].wheel_speed_radps == pytest.approx(speed, rel=1e-3)
+
+    # a re-sent step (here with other content) gets the previous answer, state untouched
+    repeats = sensor.repeat_count
+    again = peer.send(39, 99.0, 123.0)
+    assert_messages_equal(replies[-1], again)
+    assert sensor.repeat_count > repeats
+    following = peer.send(40, speed, speed * 40 * PERIOD_S)
+
+    params = sensor.sensor.as_array(0)
+    state = initial_sensor_state(1)
+    for k in range(41):
+        expected = sample_sensor(0, state, speed, speed * k * PERIOD_S, k * PERIOD_S, params)
+    assert following.wheel_speed_radps == expected[0] and following.valid == expected[1]
+
+    # a stale step is dropped
+    stale_before = sensor.stale_count
+    peer.states.publish(PlantState(step=7))
+    assert spin_until(ros_executor, lambda: sensor.stale_count > stale_before, TIMEOUT_S)
+
+    # step 0 again: a new episode, a fresh sensor (a tone wheel needs two edges again)
+    resets = sensor.reset_count
+    fresh = peer.send(0, speed, 0.0)
+    assert sensor.reset_count == resets + 1
+    assert not fresh.valid and fresh.edge_count == 0
+
+
+def test_sensor_parameters_apply_at_the_next_episode(
+    ros_context, ros_executor, make_node, add_node
+):
+    peer = SensorPeer(make_node, ros_executor)
+    sensor = add_node(
+        WheelSpeedSensorNode(context=ros_context, parameter_overrides=overrides(mode='tone_wheel'))
+    )
+    assert wait_for_match(ros_executor, peer.states)
+    peer.send(0, 20.0, 0.0)
+    refused = sensor.set_parameters([Parameter('teeth_per_revolution', value=0)])[0]
+    assert not refused.successful
+    assert sensor.set_parameters([Parameter('teeth_per_revolution', value=24)])[0].successful
+    assert peer.send(1, 20.0, 0.02).teeth_per_revolution == 48  # the episode keeps its sensor
+    assert peer.send(0, 20.0, 0.0).teeth_per_revolution == 24
+
+
+def test_ideal_sensor_reports_the_true_speed(ros_context, ros_executor, make_node, add_node):
+    peer = SensorPeer(make_node, ros_executor)
+    add_node(WheelSpeedSensorNode(context=ros_context))
+    assert wait_for_match(ros_executor, peer.states)
+    reply = peer.send(0, 17.25, 0.0)
+    assert reply.valid and reply.wheel_speed_radps == 17.25
+    assert reply.teeth_per_revolution == 0 and reply.edge_count == 0
+    assert stamp_seconds(reply.header.stamp) == 0.0
+
+
+# ---------------------------------------------------------------- valve_actuator
+
+
+class ActuatorPeer:
+    def __init__(self, make_node, executor):
+        self.executor = executor
+        self.node = make_node('actuator_peer')
+        self.replies: list[ValveState] = []
+        self.node.create_subscription(ValveState, 'abs/valve_state', self.replies.append, 10)
+        self.commands = self.node.create_publisher(ValveCommand, 'abs/valve_command', 10)
+
+    def send(self, step: int, command: int) -> ValveState:
+        message = ValveCommand(step=step, command=command)
+        message.header.stamp = seconds_stamp(step * PERIOD_S)
+        count = len(self.replies)
+        request(
+            self.executor,
+            lambda: self.commands.publish(message),
+            lambda: any(r.step == step for r in self.replies[count:]),
+            f'valve command {step}',
+        )
+        return next(r for r in self.replies[count:] if r.step == step)
+
+
+def test_actuator_is_idempotent_and_resets(ros_context, ros_executor, make_node, add_node):
+    peer = ActuatorPeer(make_node, ros_executor)
+    actuator = add_node(ValveActuatorNode(context=ros_context))
+    assert wait_for_match(ros_executor, peer.commands)
+    replies = [peer.send(k, vt.COMMAND_RELEASE) for k in range(10)]
+    assert replies[0].hold_valve_open and not replies[0].release_valve_open  # delays
+    assert replies[1].release_valve_open and replies[2].hold_valve_open
+    assert not replies[3].hold_valve_open
+    last = replies[-1]
+    assert last.switch_count == 2 and last.command == vt.COMMAND_RELEASE
+    assert stamp_seconds(last.hold_valve_last_switch) == pytest.approx(0.003)
+    assert stamp_seconds(last.release_valve_last_switch) == pytest.approx(0.001)
+
+    # a re-sent step (here with another command) gets the previous answer, valves untouched
+    again = peer.send(9, vt.COMMAND_APPLY)
+    assert_messages_equal(last, again)
+    assert actuator.repeat_count >= 1
+    following = peer.send(10, vt.COMMAND_APPLY)
+    state = vt.initial_valve_state(1)
+    params = vt.load_valve_params().as_array()
+    for k in range(10):
+        vt.update_valves(0, state, vt.COMMAND_RELEASE, k * PERIOD_S, params)
+    hold, release = vt.update_valves(0, state, vt.COMMAND_APPLY, 10 * PERIOD_S, params)
+    assert (following.hold_valve_open, following.release_valve_open) == (hold, release)
+    assert following.refused_switch_count == int(state[0, vt.V_REFUSED_COUNT]) > 0
+
+    # an invalid command code: logged, acted on as APPLY (de-energised)
+    invalid = peer.send(11, 7)
+    assert invalid.command == vt.COMMAND_APPLY and actuator.invalid_command_count == 1
+
+    # step 0 again: a new episode, fresh valves
+    fresh = peer.send(0, vt.COMMAND_APPLY)
+    assert fresh.hold_valve_open and not fresh.release_valve_open
+    assert fresh.switch_count == 0 and fresh.refused_switch_count == 0
+    assert actuator.reset_count == 2
+
+
+def test_plant_node_state_matches_the_core(ros_context, ros_executor, make_node, add_node):
+    # ten periods through the plant node equal ten periods of the core (the batch runner's step)
+    peer = PlantPeer(make_node, ros_executor)
+    plant = add_node(PlantNode(context=ros_context, parameter_overrides=overrides(surface='ice')))
+    peer.wait_state(0)
+    for step in range(10):
+        state = peer.answer(step)
+    models = PlantModels.load()
+    reference = PlantEpisode(plant.episode.scenario, models, 70.0)
+    for _ in range(10):
+        reference.advance(True, False)
+    assert state.position_m == reference.state[0, bd.S_POSITION]
+    assert state.wheel_angle_rad == reference.state[0, bd.S_WHEEL_ANGLE]
+    np.testing.assert_array_equal(
+        [state.speed_mps, state.relaxed_slip, state.caliper_pressure_bar],
+        reference.state[0, [bd.S_SPEED, bd.S_RELAXED_SLIP, bd.S_PRESSURE]],
+    )
+
+
+# ---------------------------------------------------------------- executor
+
+
+def test_events_executor_keeps_sim_time_timers_regular():
+    """A /clock-driven timer of a node spun by spin(make_executor()) fires every period."""
+    with private_context() as clock_context, private_context() as context:
+        clock_node = Node('clock_source', context=clock_context)
+        clock_publisher = clock_node.create_publisher(Clock, '/clock', 10)
+        ticks = {'k': 0}
+
+        def tick() -> None:
+            # 2 ms of simulated time per wall-clock millisecond, as a fast lock-step graph
+            ticks['k'] += 1
+            clock_publisher.publish(Clock(clock=seconds_stamp(ticks['k'] * 2 * PERIOD_S)))
+
+        clock_node.create_timer(PERIOD_S, tick, clock=SteadyClock(clock_type=ClockType.STEADY_TIME))
+        clock_executor = SingleThreadedExecutor(context=clock_context)
+        clock_executor.add_node(clock_node)
+        stopped = threading.Event()
+        feeder = threading.Thread(target=lambda: spin_until(clock_executor, stopped.is_set, 60.0))
+        user = Node(
+            'sim_time_user', context=context, parameter_overrides=overrides(use_sim_time=True)
+        )
+        fired = []
+
+        def on_timer() -> None:
+            fired.append(user.get_clock().now().nanoseconds * 1e-9)
+            if len(fired) >= 25:
+                context.try_shutdown()
+
+        user.create_timer(0.02, on_timer)
+        feeder.start()
+        try:
+            spin(user, make_executor(context))
+        except ExternalShutdownException:
+            pass
+        finally:
+            stopped.set()
+            feeder.join()
+            user.destroy_node()
+            clock_node.destroy_node()
+        assert len(fired) >= 25
+        np.testing.assert_allclose(np.diff(fired[2:]), 0.02, atol=0.0025)  # one clock step

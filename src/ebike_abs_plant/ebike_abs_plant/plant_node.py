@@ -213,6 +213,8 @@ class PlantEpisode:
         self.period_s = models.simulation.control_period_s
         self.substeps = models.simulation.substeps(scenario.surface)
         self.step = 0
+        # the batch runner's count: periods 0 .. max_steps - 1 are advanced at most
+        self.max_steps = math.ceil(scenario.max_duration_s / self.period_s - 1e-9)
         # valve states integrated over the last period: before step 0 the modulator is at rest
         self.hold_valve_open = True
         self.release_valve_open = False
@@ -238,7 +240,7 @@ class PlantEpisode:
 
     @property
     def time_s(self) -> float:
-        """Episode time of the current state, ``t_k = k T`` [s]."""
+        """Episode time of the current state, ``t_k = k T`` [s] (without ``time_offset_s``)."""
         return self.step * self.period_s
 
     @property
@@ -255,11 +257,17 @@ class PlantEpisode:
 
     @property
     def finished(self) -> bool:
-        """Stop speed reached or maximum duration elapsed."""
-        return self.stopped or self.time_s >= self.scenario.max_duration_s
+        """Stop speed reached or maximum duration elapsed (``k T >= max_duration_s``)."""
+        return self.stopped or self.step >= self.max_steps
 
     def advance(self, hold_valve_open: bool, release_valve_open: bool) -> None:
-        """Advance from state k to k+1 with these valve states and the lever pressure at t_k."""
+        """Advance from state k to k+1 (eq. 2.1-2.16, :func:`bike_dynamics.advance_episode`).
+
+        Parameters
+        ----------
+        hold_valve_open, release_valve_open : bool
+            Valve states held over the period (section 2.5); the lever pressure is that at t_k.
+        """
         bd.advance_episode(
             0,
             self.state,
@@ -279,7 +287,13 @@ class PlantEpisode:
         self.step += 1
 
     def message(self, stamp: Time) -> PlantState:
-        """The current state as a PlantState stamped ``stamp``."""
+        """The current state (the 9 states of eq. 2.1 and the derived signals) as a PlantState.
+
+        Parameters
+        ----------
+        stamp : builtin_interfaces.msg.Time
+            Header stamp: ``t_k`` in lock-step mode, the node clock in real-time mode.
+        """
         state, outputs = self.state[0], self.outputs[0]
         return PlantState(
             header=Header(stamp=stamp),
@@ -372,6 +386,7 @@ class PlantNode(Node):
         self._watchdog_timer: Timer | None = None
         self._tick_timer: Timer | None = None
 
+        # compile the kernels now, not in the first period of the handshake
         PlantEpisode(default, self._models, default.lever_pressure_bar).advance(True, False)
 
         self._clock_pub = self.create_publisher(ClockMessage, '/clock', 10)

@@ -58,11 +58,11 @@ def python_loop(runner: BatchRunner, scenario, controller) -> float:
     """One episode by the batch kernel's own loop run as plain Python (cores still compiled)."""
     model = runner.model
     result = runner.run([scenario], [controller])  # reference, and warms the kernels
+    roads = model.road_profile(scenario)[None, :]
     state = bd.initial_state(
-        np.array([scenario.initial_speed_mps]), model.bike.vehicle.wheel_radius_m
+        np.array([scenario.initial_speed_mps]), model.bike.vehicle.wheel_radius_m, roads[:, 0]
     )
     outputs = np.zeros((1, bd.OUTPUT_COUNT))
-    roads = model.road_profile(scenario)[None, :]
     tyres = model.tyres[scenario.surface].as_array()[None, :]
     bike = model.bike.as_array()
     bd.update_outputs(0, state, outputs, tyres, roads, model.road_settings.spacing_m, bike)
@@ -113,7 +113,7 @@ def solve_ivp_episode(runner: BatchRunner, scenario, controller) -> float:
     road = model.road_profile(scenario)
     spacing = model.road_settings.spacing_m
     state = bd.initial_state(
-        np.array([scenario.initial_speed_mps]), model.bike.vehicle.wheel_radius_m
+        np.array([scenario.initial_speed_mps]), model.bike.vehicle.wheel_radius_m, road[:1]
     )
     sensor_state, valve_state = initial_sensor_state(1), initial_valve_state(1)
     control_state = initial_controller_state(1)

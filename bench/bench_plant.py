@@ -50,12 +50,12 @@ def stop_distances(surface: str, count: int, substeps: int, road_class: str = 'A
     """Braking distances [m] of ``count`` no-ABS stops (seeds 0..count-1), all advanced together
     by the vectorised core; the stop-speed crossing is interpolated within the last period."""
     scenario = SIMULATION.default_scenario.with_changes(surface=surface, road_class=road_class)
+    roads = np.stack([generate_profile(road_class, seed, ROAD, ROAD_PSD) for seed in range(count)])
     state = bd.initial_state(
-        np.full(count, scenario.initial_speed_mps), BIKE.vehicle.wheel_radius_m
+        np.full(count, scenario.initial_speed_mps), BIKE.vehicle.wheel_radius_m, roads[:, 0]
     )
     outputs = np.zeros((count, bd.OUTPUT_COUNT))
     tyres = np.tile(TYRES[surface].as_array(), (count, 1))
-    roads = np.stack([generate_profile(road_class, seed, ROAD, ROAD_PSD) for seed in range(count)])
     params = BIKE.as_array()
     hold, release = np.ones(count, dtype=bool), np.zeros(count, dtype=bool)
     active = np.ones(count, dtype=bool)

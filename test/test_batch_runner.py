@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from ebike_abs_controller.controller import load_controller_settings
+from ebike_abs_controller.gain_table import load_gain_table
 from ebike_abs_plant.config import ConfigError
 from ebike_abs_tuner.batch_runner import TRACE_CHANNELS, BatchRunner
 
@@ -48,7 +49,8 @@ def test_abs_off_wet_locks_and_thesis_gains_do_not_prevent_it(runner):
     settings = load_controller_settings(surface='wet')
     off = runner.run([wet], [settings.controller_params('none')]).episode(0)
     thesis = runner.run([wet], [cbm('wet', 16.38, 0.001)]).episode(0)
-    tuned = runner.run([wet], [cbm('wet', 14.2, 0.0206)]).episode(0)
+    table = load_gain_table()['wet']  # the shipped, GA-tuned table
+    tuned = runner.run([wet], [cbm('wet', table.k1_mps2, table.release_delay_s)]).episode(0)
     assert off['locked'] and off['min_slip'] < -0.9 and off['release_cycles'] == 0
     # a 1 ms release at 110 bar/s removes 0.11 bar: the thesis's wet gains cannot unlock the wheel
     assert thesis['locked'] and thesis['release_cycles'] > 0
@@ -70,7 +72,7 @@ def test_window_ends_episode_at_window_or_stop(runner):
 
 def test_trace_is_consistent_with_kpis(runner):
     wet = runner.model.simulation.default_scenario.with_changes(surface='wet')
-    result = runner.run([wet], [cbm('wet', 14.2, 0.0206)], record=True)
+    result = runner.run([wet], [cbm('wet', 14.0, 0.02)], record=True)
     trace = result.trace(0)
     episode = result.episode(0)
     assert set(trace) == set(TRACE_CHANNELS)

@@ -94,7 +94,9 @@ def brake(
     tyre = models.tyres[surface].as_array()[None, :]
     params = models.bike.as_array()
     state = bd.initial_state(
-        np.array([initial_speed_kmh / KMH_PER_MPS]), models.bike.vehicle.wheel_radius_m
+        np.array([initial_speed_kmh / KMH_PER_MPS]),
+        models.bike.vehicle.wheel_radius_m,
+        profile[:, 0],
     )
     outputs = np.zeros((1, bd.OUTPUT_COUNT))
     bd.update_outputs(0, state, outputs, tyre, profile, models.road.spacing_m, params)
@@ -170,6 +172,15 @@ def near_peak_pattern(models: Models, surface: str) -> Pattern:
         return memory['command']
 
     return pattern
+
+
+def near_peak_conditions(surface: str) -> dict[str, float]:
+    """A stop that drives the wheel past the peak slip: the thesis's 70 bar from 25 km/h, but on
+    dry, where that stays well below the peak (-0.08 against -0.18), 150 bar from 50 km/h (the
+    caliper's 110 bar/s then has time to pass the lock-up pressure)."""
+    if surface == 'dry':
+        return {'lever_pressure_bar': 150.0, 'initial_speed_kmh': 50.0}
+    return {}
 
 
 def replay(commands: tuple[int, ...]) -> Pattern:
@@ -265,10 +276,18 @@ def test_step_halving_converges_near_the_peak(models, surface):
         road_class='A',
         substeps=4 * substeps,
         pattern=near_peak_pattern(models, surface),
+        **near_peak_conditions(surface),
     )
     assert vt.COMMAND_RELEASE in recorded.commands
     runs = [
-        brake(models, surface, road_class='A', substeps=n, pattern=replay(recorded.commands))
+        brake(
+            models,
+            surface,
+            road_class='A',
+            substeps=n,
+            pattern=replay(recorded.commands),
+            **near_peak_conditions(surface),
+        )
         for n in (substeps, 2 * substeps)
     ]
     assert all(run.stopped and run.min_slip > -0.5 for run in runs)
@@ -278,7 +297,13 @@ def test_step_halving_converges_near_the_peak(models, surface):
 
 @pytest.mark.parametrize('surface', SURFACES)
 def test_near_peak_pattern_keeps_the_wheel_turning(models, surface):
-    run = brake(models, surface, road_class='A', pattern=near_peak_pattern(models, surface))
+    run = brake(
+        models,
+        surface,
+        road_class='A',
+        pattern=near_peak_pattern(models, surface),
+        **near_peak_conditions(surface),
+    )
     assert run.stopped and run.min_slip > -0.5
     assert run.commands.count(vt.COMMAND_RELEASE) > 0
 

@@ -11,6 +11,8 @@
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>rosgraph_msgs</exec_depend>
   <exec_depend>diagnostic_msgs</exec_depend>
+  <exec_depend>rcl_interfaces</exec_depend>
+  <exec_depend>std_srvs</exec_depend>
   <exec_depend>ebike_abs_msgs</exec_depend>
   <exec_depend>ebike_abs_plant</exec_depend>
   <exec_depend>ebike_abs_controller</exec_depend>

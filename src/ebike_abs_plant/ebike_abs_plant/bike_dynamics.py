@@ -96,12 +96,22 @@ OUTPUT_COUNT = 7
 SPEED_FLOOR_MPS = 0.1  # denominators of slip and tau never go below this
 
 
-def initial_state(speeds_mps: np.ndarray, wheel_radius_m: float) -> np.ndarray:
-    """State of shape (N, STATE_COUNT): free rolling at ``speeds_mps`` (N,), no pressure."""
+def initial_state(
+    speeds_mps: np.ndarray, wheel_radius_m: float, road_height_m: np.ndarray | None = None
+) -> np.ndarray:
+    """State of shape (N, STATE_COUNT): free rolling at ``speeds_mps`` (N,), no pressure.
+
+    The suspension starts at rest on the road: both masses sit ``road_height_m`` (N,) (the road
+    height at x = 0, default 0) above their flat-road equilibrium, so the tyre starts with its
+    static load m g lambda.
+    """
     speeds = np.asarray(speeds_mps, dtype=float).reshape(-1)
     state = np.zeros((speeds.size, STATE_COUNT))
     state[:, S_SPEED] = speeds
     state[:, S_WHEEL_SPEED] = speeds / wheel_radius_m
+    if road_height_m is not None:
+        state[:, S_SPRUNG_Z] = road_height_m
+        state[:, S_UNSPRUNG_Z] = road_height_m
     return state
 
 

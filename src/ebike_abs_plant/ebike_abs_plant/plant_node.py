@@ -225,7 +225,9 @@ class PlantEpisode:
             scenario.road_class, scenario.seed, models.road, models.road_psd_m3
         )[None, :]
         self.state = bd.initial_state(
-            np.array([scenario.initial_speed_mps]), models.bike.vehicle.wheel_radius_m
+            np.array([scenario.initial_speed_mps]),
+            models.bike.vehicle.wheel_radius_m,
+            road_height_m=self._profiles[:, 0],
         )
         self.outputs = np.zeros((1, bd.OUTPUT_COUNT))
         bd.update_outputs(

@@ -228,10 +228,11 @@ class BatchRunner:
         if substeps_scale < 1:
             raise ValueError(f'substeps_scale must be >= 1, got {substeps_scale!r}')
         radius = model.bike.vehicle.wheel_radius_m
-        state = bd.initial_state(np.array([s.initial_speed_mps for s in scenarios]), radius)
-        outputs = np.zeros((count, bd.OUTPUT_COUNT))
         tyres = np.stack([tyre_for_surface(s.surface, model.tyres).as_array() for s in scenarios])
         roads = np.stack([self._profile(s) for s in scenarios])
+        speeds = np.array([s.initial_speed_mps for s in scenarios])
+        state = bd.initial_state(speeds, radius, road_height_m=roads[:, 0])
+        outputs = np.zeros((count, bd.OUTPUT_COUNT))
         substeps = np.array(
             [model.simulation.substeps(s.surface) * substeps_scale for s in scenarios],
             dtype=np.int64,

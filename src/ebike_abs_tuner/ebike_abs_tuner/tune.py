@@ -24,9 +24,11 @@ from pathlib import Path
 from ebike_abs_controller.controller import load_controller_settings
 from ebike_abs_controller.gain_table import save_gain_table
 from ebike_abs_plant.config import ConfigError
+from ebike_abs_plant.scenario import Scenario
 from ebike_abs_plant.tyre import SURFACES
 from ebike_abs_tuner.batch_runner import BatchRunner
 from ebike_abs_tuner.genetic_algorithm import GenerationResult
+from ebike_abs_tuner.graph_episode import EpisodeRequest, GraphEpisodeError, run_graph_episode
 from ebike_abs_tuner.tuning import (
     SurfaceTuning,
     TuningConfig,
@@ -178,14 +180,19 @@ def run(args: argparse.Namespace) -> dict[str, object]:
         },
     }
     if not args.no_graph:
-        from ebike_abs_tuner.graph_check import recheck_on_graph
-
         for r in results:
             summary['surfaces'][r.surface]['graph'] = recheck_on_graph(
                 scenario.with_changes(surface=r.surface), r.gains, output / f'{r.surface}-best'
             )
+    summary['elapsed_s'] = time.perf_counter() - started
     (output / SUMMARY_FILE).write_text(json.dumps(summary, indent=2))
     return summary
+
+
+def recheck_on_graph(scenario: Scenario, gains: dict[str, float], bag_path: Path) -> dict:
+    """Run one CBM episode with ``gains`` on the node graph, recorded to ``bag_path``."""
+    request = EpisodeRequest(scenario=scenario, controller='cbm', gains=gains, bag_path=bag_path)
+    return run_graph_episode(request).summary()
 
 
 def format_summary(summary: dict[str, object]) -> str:
@@ -213,7 +220,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         summary = run(args)
-    except (ConfigError, ValueError, OSError) as error:
+    except (ConfigError, ValueError, OSError, GraphEpisodeError) as error:
         print(f'tune: error: {error}', file=sys.stderr)
         return 2
     print(format_summary(summary))

@@ -141,7 +141,7 @@ class TunerNode(Node):
     def _run(self) -> None:
         try:
             self._tune_all()
-        except (ConfigError, ValueError, OSError, RuntimeError, TimeoutError) as error:
+        except (ConfigError, ValueError, OSError, RuntimeError) as error:  # graph errors too
             self.failed = str(error)
             self.get_logger().error(f'tuning failed: {error}')
         finally:
@@ -289,9 +289,7 @@ class TunerNode(Node):
             base = load_controller_settings(surface=scenario.surface).controller_params('cbm')
             episodes = self._run_goals(scenario, [with_gains(base, result.gains)], False, 0.0)
             return episodes[0]
-        from ebike_abs_tuner.graph_check import recheck_on_graph
-
-        return recheck_on_graph(scenario, result.gains, output / f'{result.surface}-best')
+        return tune.recheck_on_graph(scenario, result.gains, output / f'{result.surface}-best')
 
 
 def episode_goal(

@@ -93,8 +93,8 @@ TRACE_FIELDS = (
 )
 
 OUTPUT_TAIL_LINES = 15
-SIGINT_TIMEOUT_S = 5.0  # per group of processes, then SIGTERM
-SIGTERM_TIMEOUT_S = 3.0  # then SIGKILL
+SIGINT_TIMEOUT_S = 3.0  # per group of processes, then SIGTERM
+SIGTERM_TIMEOUT_S = 2.0  # then SIGKILL
 PLANT_EXIT_TIMEOUT_S = 3.0  # the plant exits by itself after its finished repeats
 RECORDER_CLOSE_TIMEOUT_S = 15.0  # the recorder closes its bag on SIGINT
 POLL_PERIOD_S = 0.1  # wall-clock period of process checks while spinning
@@ -708,7 +708,7 @@ def run_graph_episode(
         Path(request.bag_path).parent.mkdir(parents=True, exist_ok=True)
     processes: list[_NodeProcess] = []
     observer = _Observer(namespace, on_feedback)
-    succeeded = False
+    failed = True  # keep a temporary log directory only when something went wrong
     try:
         for launch in launches:
             processes.append(_NodeProcess(launch, namespace, log_dir))
@@ -719,14 +719,17 @@ def run_graph_episode(
         plant = processes[0]
         _stop_processes([plant], PLANT_EXIT_TIMEOUT_S)
         trace = observer.trace()
-        succeeded = True
+        failed = False
+    except EpisodeCancelledError:
+        failed = False
+        raise
     finally:
         try:
             _stop_processes(processes[:4], SIGINT_TIMEOUT_S)
             _stop_processes(processes[4:], RECORDER_CLOSE_TIMEOUT_S)
         finally:
             observer.close()
-            if own_log_dir and succeeded:
+            if own_log_dir and not failed:
                 shutil.rmtree(log_dir, ignore_errors=True)
     recorder = processes[4:]
     if recorder and recorder[0].poll() != 0:
@@ -775,6 +778,7 @@ class _EpisodeLoop:
         self.processes = processes
         self.deadline_s = deadline_s
         self.should_stop = should_stop
+        self.log_dir = processes[0].log_path.parent
 
     def _check(self, phase: str) -> None:
         """Raise if the caller cancelled, a process died, or the overall deadline passed."""
@@ -798,8 +802,8 @@ class _EpisodeLoop:
                 raise GraphEpisodeError(process.died_message(f'while {phase}'))
         if time.monotonic() > self.deadline_s:
             raise GraphEpisodeError(
-                f'wall-clock timeout of {self.request.overall_timeout_s:.0f} s while {phase} '
-                f'(namespace {self.observer.namespace})'
+                f'wall-clock timeout of {self.request.overall_timeout_s:g} s while {phase} '
+                f'(namespace {self.observer.namespace}, process output in {self.log_dir})'
             )
 
     def connect(self) -> None:
@@ -813,8 +817,8 @@ class _EpisodeLoop:
                 return
             if time.monotonic() > limit_s:
                 raise GraphEpisodeError(
-                    f'the graph did not connect within {self.request.startup_timeout_s:.0f} s; '
-                    f'missing: {", ".join(missing)}'
+                    f'the graph did not connect within {self.request.startup_timeout_s:g} s; '
+                    f'missing: {", ".join(missing)} (process output in {self.log_dir})'
                 )
             self.observer.spin(POLL_PERIOD_S)
 

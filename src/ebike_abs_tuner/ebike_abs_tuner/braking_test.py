@@ -1,0 +1,575 @@
+"""``braking_test``: the project's main job (``make demo``), thesis section 3.3 on the node graph.
+
+    braking_test [--name NAME] [--surfaces dry,wet,snow,ice] [--no-oracle] [--runs-dir runs]
+                 [--max-duration-s S] [--jobs N]
+
+Runs the scenario matrix of ``config/scenarios.yaml`` (``braking_test``: every surface with ABS on
+and off, plus the reference controller, the peak-slip oracle, per surface), each as one episode of
+:func:`ebike_abs_tuner.graph_episode.run_graph_episode`: plant, wheel-speed sensor, valve actuator
+and controller as separate processes over DDS, recorded by the ``recorder`` node. Every run uses
+the scenario defaults of ``config/simulation.yaml`` with its surface; ABS-on runs use the
+surface's entry of the gain table (``config/cbm_gains.yaml``). One progress line per run.
+
+Outputs under ``<runs-dir>/<name>/`` (``<name>`` defaults to the UTC time):
+
+* ``<surface>-abs/``, ``<surface>-off/``, ``<surface>-oracle/``: ``bag/`` (rosbag2) and
+  ``logs/`` (each process's output);
+* ``summary.json``: settings, gains, the KPIs of every run (read back from its bag,
+  :mod:`ebike_abs_tuner.kpis`) and its wall time;
+* one PNG per run (thesis figures 3.4-3.11) and one comparison per surface
+  (:mod:`ebike_abs_tuner.plots`);
+* ``report.md``: braking distance within 0.85 s and to 8 km/h, ABS on vs off, next to thesis
+  table 3.3 (:mod:`ebike_abs_tuner.report`), the oracle reference, and every KPI.
+
+The tables are printed at the end. Exit code 0 when every run succeeded, 1 when a run failed (the
+others are still analysed), 2 on bad arguments or configuration (one line on stderr), 130 when
+interrupted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import re
+import signal
+import sys
+import threading
+import time
+from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import NoReturn
+
+from ebike_abs_controller.gain_table import SurfaceGains, gains_for_surface, load_gain_table
+from ebike_abs_plant.config import ConfigError, config_path, load_yaml
+from ebike_abs_plant.parameters import load_bike_params
+from ebike_abs_plant.scenario import Scenario, load_simulation_settings
+from ebike_abs_plant.tyre import SURFACES
+from ebike_abs_tuner.analyze import run_kpis
+from ebike_abs_tuner.bag_io import BagError, RunTrace, read_run_trace
+from ebike_abs_tuner.graph_episode import (
+    EpisodeCancelledError,
+    EpisodeRequest,
+    EpisodeResult,
+    GraphEpisodeError,
+    run_graph_episode,
+)
+from ebike_abs_tuner.plots import plot_comparison, plot_run
+from ebike_abs_tuner.report import kpi_table, markdown_table, thesis_comparison_table
+
+PROG = 'braking_test'
+PACKAGE = 'ebike_abs_tuner'
+DEFAULT_JOBS = 2
+MAX_JOBS = 16
+EXIT_RUN_FAILED = 1
+EXIT_BAD_INPUT = 2
+EXIT_INTERRUPTED = 130
+MODES = ('abs', 'off', 'oracle')  # directory suffixes
+MODE_TITLES = {'abs': 'ABS on (CBM)', 'off': 'ABS off', 'oracle': 'oracle reference'}
+# labels of the analysis: report.parse_run_label reads surface and ABS mode from them
+MODE_LABELS = {'abs': 'abs_on', 'off': 'abs_off', 'oracle': 'oracle'}
+NAME_PATTERN = re.compile(r'[A-Za-z0-9][A-Za-z0-9_.-]*')
+# longest runs first, so that parallel jobs end together (an ice stop lasts ~12 s simulated)
+SURFACE_ORDER = ('ice', 'snow', 'wet', 'dry')
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors (exit code 2)."""
+
+    def error(self, message: str) -> NoReturn:
+        """Print ``braking_test: error: message`` and exit 2."""
+        self.exit(EXIT_BAD_INPUT, f'{self.prog}: error: {message}\n')
+
+
+def _surfaces(text: str) -> tuple[str, ...]:
+    names = [name.strip() for name in text.split(',') if name.strip()]
+    if not names:
+        raise argparse.ArgumentTypeError('give at least one surface, e.g. wet or dry,wet')
+    unknown = [name for name in names if name not in SURFACES]
+    if unknown:
+        raise argparse.ArgumentTypeError(
+            f'unknown surface(s) {", ".join(unknown)}; known: {", ".join(SURFACES)}'
+        )
+    return tuple(dict.fromkeys(names))
+
+
+def _duration(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f'{text!r} is not a number') from None
+    if not (math.isfinite(value) and 0.0 < value <= 600.0):
+        raise argparse.ArgumentTypeError(f'{text!r} is not within (0, 600] s')
+    return value
+
+
+def _jobs(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f'{text!r} is not a whole number') from None
+    if not 1 <= value <= MAX_JOBS:
+        raise argparse.ArgumentTypeError(f'{value} is not within 1-{MAX_JOBS}')
+    return value
+
+
+def _name(text: str) -> str:
+    if not NAME_PATTERN.fullmatch(text):
+        raise argparse.ArgumentTypeError(
+            f'{text!r} is not a directory name of letters, digits, "_", "." and "-"'
+        )
+    return text
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Command-line interface of ``braking_test``."""
+    parser = _Parser(
+        prog=PROG,
+        description='Braking test of thesis section 3.3 on the ROS 2 node graph: every surface '
+        'with ABS on and off (and the oracle reference), recorded, analysed and reported.',
+    )
+    parser.add_argument(
+        '--name', type=_name, help='run name: output in RUNS_DIR/NAME (default: the UTC time)'
+    )
+    parser.add_argument(
+        '--surfaces', type=_surfaces, help='comma-separated (default: those of scenarios.yaml)'
+    )
+    parser.add_argument('--no-oracle', action='store_true', help='skip the oracle reference runs')
+    parser.add_argument('--runs-dir', type=Path, default=Path('runs'), help='default: runs')
+    parser.add_argument(
+        '--max-duration-s', type=_duration, help='end each run after this simulated time'
+    )
+    parser.add_argument(
+        '--jobs', type=_jobs, default=DEFAULT_JOBS,
+        help=f'episodes run in parallel, each in its own namespace (default: {DEFAULT_JOBS})',
+    )  # fmt: skip
+    return parser
+
+
+@dataclass(frozen=True)
+class TestRun:
+    """One run of the matrix."""
+
+    surface: str
+    mode: str  # one of MODES
+    scenario: Scenario
+    gains: SurfaceGains | None  # ABS on only
+    directory: Path
+
+    @property
+    def name(self) -> str:
+        """Directory name, e.g. ``wet-abs``."""
+        return f'{self.surface}-{self.mode}'
+
+    @property
+    def label(self) -> str:
+        """Label of the analysis, e.g. ``wet_abs_on``."""
+        return f'{self.surface}_{MODE_LABELS[self.mode]}'
+
+    @property
+    def controller(self) -> str:
+        """Controller kind of the graph episode."""
+        return {'abs': 'cbm', 'off': 'none', 'oracle': 'oracle'}[self.mode]
+
+    def request(self, window_s: float) -> EpisodeRequest:
+        """The graph episode of this run, recorded to ``<directory>/bag``."""
+        gains = {}
+        if self.gains is not None:
+            gains = {
+                'k1_mps2': self.gains.k1_mps2,
+                'k3_mps2': self.gains.k3_mps2,
+                'release_delay_s': self.gains.release_delay_s,
+            }
+        return EpisodeRequest(
+            scenario=self.scenario,
+            controller=self.controller,
+            gains=gains,
+            bag_path=self.directory / 'bag',
+            log_dir=self.directory / 'logs',
+            window_s=window_s,
+        )
+
+
+@dataclass(frozen=True)
+class Matrix:
+    """The runs of one braking test and their common settings."""
+
+    runs: tuple[TestRun, ...]
+    window_s: float
+    thesis_m: dict[str, dict[str, float]]
+    gains: dict[str, SurfaceGains]
+
+
+def load_matrix(args: argparse.Namespace, output: Path) -> Matrix:
+    """The runs ``args`` select from ``config/scenarios.yaml``; ConfigError when it is invalid."""
+    path = config_path(PACKAGE, 'scenarios.yaml')
+    data = load_yaml(path)
+    settings = data.get('braking_test')
+    thesis = data.get('thesis_table_3_3_m')
+    if not isinstance(settings, dict) or not isinstance(thesis, dict):
+        raise ConfigError(f'{path}: expected mappings braking_test and thesis_table_3_3_m')
+    surfaces = args.surfaces or tuple(settings.get('surfaces', ()))
+    for surface in surfaces:
+        if surface not in SURFACES:
+            raise ConfigError(f'{path}: braking_test.surfaces: unknown surface {surface!r}')
+    # YAML 1.1 reads a bare on / off as true / false
+    abs_modes = settings.get('abs_modes', ['on', 'off'])
+    if not isinstance(abs_modes, list):
+        raise ConfigError(f'{path}: braking_test.abs_modes must be a list of on, off')
+    abs_modes = [{True: 'on', False: 'off'}.get(mode, mode) for mode in abs_modes]
+    if not set(abs_modes) <= {'on', 'off'}:
+        raise ConfigError(f'{path}: braking_test.abs_modes {abs_modes} is not a list of on, off')
+    reference = settings.get('reference_controller', 'oracle')
+    if reference not in ('oracle', None):
+        raise ConfigError(f'{path}: braking_test.reference_controller must be oracle or null')
+    window_s = settings.get('window_s', 0.85)
+    if isinstance(window_s, bool) or not isinstance(window_s, (int, float)) or window_s <= 0.0:
+        raise ConfigError(f'{path}: braking_test.window_s = {window_s!r} must be > 0')
+    modes = [mode for mode, key in (('abs', 'on'), ('off', 'off')) if key in abs_modes]
+    if reference == 'oracle' and not args.no_oracle:
+        modes.append('oracle')
+    if not modes:
+        raise ConfigError('nothing to run: no ABS mode and no oracle')
+    defaults = load_simulation_settings().default_scenario
+    if args.max_duration_s is not None:
+        defaults = defaults.with_changes(max_duration_s=args.max_duration_s)
+    table = load_gain_table()
+    gains = {surface: gains_for_surface(surface, table) for surface in surfaces if 'abs' in modes}
+    runs = tuple(
+        TestRun(
+            surface=surface,
+            mode=mode,
+            scenario=defaults.with_changes(surface=surface),
+            gains=gains[surface] if mode == 'abs' else None,
+            directory=output / f'{surface}-{mode}',
+        )
+        for surface in surfaces
+        for mode in modes
+    )
+    thesis_m = {
+        str(surface): {str(k): float(v) for k, v in values.items()}
+        for surface, values in thesis.items()
+    }
+    return Matrix(runs=runs, window_s=float(window_s), thesis_m=thesis_m, gains=gains)
+
+
+def _progress(index: int, total: int, run: TestRun, line: str) -> None:
+    print(f'[{index:>2}/{total}] {run.name:<12} {MODE_TITLES[run.mode]:<17} {line}', flush=True)
+
+
+def run_matrix(matrix: Matrix, jobs: int, stop: threading.Event) -> dict[str, EpisodeResult | str]:
+    """Run every episode (``jobs`` at once); returns run name -> result or error text."""
+    ordered = sorted(matrix.runs, key=lambda run: SURFACE_ORDER.index(run.surface))
+    outcomes: dict[str, EpisodeResult | str] = {}
+    total = len(ordered)
+    with ThreadPoolExecutor(max_workers=jobs, thread_name_prefix='episode') as pool:
+        futures: dict[Future, TestRun] = {
+            pool.submit(
+                run_graph_episode, run.request(matrix.window_s), should_stop=stop.is_set
+            ): run
+            for run in ordered
+        }
+        pending = set(futures)
+        try:
+            while pending:
+                done, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
+                for future in done:
+                    run = futures[future]
+                    try:
+                        result = future.result()
+                    except EpisodeCancelledError:
+                        continue
+                    except (GraphEpisodeError, ConfigError, OSError, ValueError) as error:
+                        outcomes[run.name] = str(error)
+                        _progress(len(outcomes), total, run, f'FAILED: {error}')
+                        continue
+                    outcomes[run.name] = result
+                    distance = (
+                        f'{result.braking_distance_m:7.3f} m to {run.scenario.stop_speed_kmh:g} '
+                        'km/h'
+                        if result.kpis['stopped']
+                        else f'{result.braking_distance_m:7.3f} m, stop speed not reached'
+                    )
+                    _progress(
+                        len(outcomes),
+                        total,
+                        run,
+                        f'{distance}, {result.sim_time_s:6.3f} s simulated in '
+                        f'{result.total_wall_time_s:5.1f} s wall '
+                        f'(real-time factor {result.real_time_factor:.2f})',
+                    )
+        except BaseException:
+            stop.set()  # every episode stops its processes; the pool then finishes at once
+            for future in pending:
+                future.cancel()
+            raise
+    return outcomes
+
+
+def analyse(
+    matrix: Matrix, outcomes: dict[str, EpisodeResult | str], output: Path
+) -> tuple[dict[str, object], str]:
+    """KPIs from the bags, plots, summary.json and report.md; returns the summary and tables."""
+    wheel_radius_m = load_bike_params().vehicle.wheel_radius_m
+    traces: dict[str, RunTrace] = {}
+    errors = {name: outcome for name, outcome in outcomes.items() if isinstance(outcome, str)}
+    for run in matrix.runs:
+        if isinstance(outcomes.get(run.name), EpisodeResult):
+            try:
+                traces[run.name] = read_run_trace(run.directory / 'bag', label=run.label)
+            except BagError as error:
+                errors[run.name] = str(error)
+    ok_runs = [run for run in matrix.runs if run.name in traces]
+    oracle_adhesion: dict[str, float | None] = {}
+    kpis: dict[str, dict[str, object]] = {}
+    for run in sorted(ok_runs, key=lambda r: r.mode != 'oracle'):  # oracles first
+        stop_speed_mps = run.scenario.stop_speed_mps
+        kpis[run.name] = run_kpis(
+            traces[run.name],
+            stop_speed_mps=stop_speed_mps,
+            window_s=matrix.window_s,
+            oracle_adhesion_utilisation=oracle_adhesion.get(run.surface),
+        )
+        if run.mode == 'oracle':
+            oracle_adhesion[run.surface] = kpis[run.name]['adhesion_utilisation']
+    plots: dict[str, str] = {}
+    for run in ok_runs:
+        gains = run.gains
+        plots[run.label] = plot_run(
+            traces[run.name],
+            output / f'{run.label}.png',
+            wheel_radius_m=wheel_radius_m,
+            k1_mps2=gains.k1_mps2 if gains else None,
+            k3_mps2=gains.k3_mps2 if gains else None,
+        ).name
+    for surface in dict.fromkeys(run.surface for run in ok_runs):
+        surface_traces = [traces[run.name] for run in ok_runs if run.surface == surface]
+        plots[f'{surface}: comparison'] = plot_comparison(
+            surface_traces, output / f'{surface}_comparison.png', wheel_radius_m=wheel_radius_m
+        ).name
+    by_label = {run.label: kpis[run.name] for run in ok_runs}
+    tables = _tables(matrix, ok_runs, kpis, by_label)
+    summary = {
+        'name': output.name,
+        'created_utc': datetime.now(UTC).isoformat(timespec='seconds'),
+        'settings': {
+            'scenario': _scenario_dict(matrix.runs[0].scenario),
+            'window_s': matrix.window_s,
+            'surfaces': list(dict.fromkeys(run.surface for run in matrix.runs)),
+            'modes': list(dict.fromkeys(run.mode for run in matrix.runs)),
+        },
+        'gains': {surface: gains.as_mapping() for surface, gains in matrix.gains.items()},
+        'runs': {
+            run.name: _run_summary(run, outcomes.get(run.name), kpis.get(run.name), output)
+            for run in matrix.runs
+        },
+        'errors': errors,
+        'thesis_table_3_3_m': matrix.thesis_m,
+    }
+    (output / 'summary.json').write_text(json.dumps(summary, indent=2) + '\n')
+    _write_report(output / 'report.md', matrix, ok_runs, by_label, tables, plots, errors)
+    return summary, tables
+
+
+def _scenario_dict(scenario: Scenario) -> dict[str, object]:
+    return {
+        'road_class': scenario.road_class,
+        'seed': scenario.seed,
+        'initial_speed_kmh': scenario.initial_speed_kmh,
+        'lever_pressure_bar': scenario.lever_pressure_bar,
+        'lever_rise_time_s': scenario.lever_rise_time_s,
+        'stop_speed_kmh': scenario.stop_speed_kmh,
+        'max_duration_s': scenario.max_duration_s,
+    }
+
+
+def _run_summary(
+    run: TestRun,
+    outcome: EpisodeResult | str | None,
+    kpis: dict[str, object] | None,
+    output: Path,
+) -> dict[str, object]:
+    entry: dict[str, object] = {
+        'label': run.label,
+        'surface': run.surface,
+        'mode': run.mode,
+        'controller': run.controller,
+        'bag': str((run.directory / 'bag').relative_to(output)),
+    }
+    if isinstance(outcome, EpisodeResult):
+        entry['graph'] = {
+            'namespace': outcome.namespace,
+            'braking_distance_m': outcome.braking_distance_m,
+            'sim_time_s': outcome.sim_time_s,
+            'wall_time_s': outcome.wall_time_s,
+            'total_wall_time_s': outcome.total_wall_time_s,
+            'real_time_factor': outcome.real_time_factor,
+            'missing_states': outcome.missing_states,
+        }
+    else:
+        entry['error'] = outcome if outcome is not None else 'not run (interrupted)'
+    if kpis is not None:
+        entry['kpis'] = kpis
+    return entry
+
+
+def _tables(
+    matrix: Matrix,
+    runs: list[TestRun],
+    kpis: dict[str, dict[str, object]],
+    by_label: dict[str, dict[str, object]],
+) -> str:
+    """The thesis comparison and the oracle reference tables (markdown)."""
+    parts = []
+    comparison = thesis_comparison_table(by_label, matrix.thesis_m)
+    if comparison is not None:
+        parts.append(comparison)
+    oracles = [run for run in runs if run.mode == 'oracle']
+    if oracles:
+        rows = []
+        for run in oracles:
+            oracle = kpis[run.name]
+            abs_run = next((r for r in runs if r.surface == run.surface and r.mode == 'abs'), None)
+            ratio = '-'
+            if abs_run is not None:
+                on, best = kpis[abs_run.name]['braking_distance_m'], oracle['braking_distance_m']
+                if on is not None and best:
+                    ratio = f'{on / best:.3f}'
+            rows.append(
+                [
+                    run.surface,
+                    _metres(oracle['window_distance_m']),
+                    _metres(oracle['braking_distance_m']),
+                    ratio,
+                    'yes' if oracle['locked'] else 'no',
+                ]
+            )
+        stop_kmh = runs[0].scenario.stop_speed_kmh
+        parts.append(
+            markdown_table(
+                [
+                    'road',
+                    f'oracle, {matrix.window_s:g} s [m]',
+                    f'oracle, to {stop_kmh:g} km/h [m]',
+                    'ABS on / oracle',
+                    'oracle locked',
+                ],
+                rows,
+            )
+        )
+    return '\n\n'.join(parts)
+
+
+def _metres(value: object) -> str:
+    return '-' if value is None else f'{value:.3f}'
+
+
+def _write_report(
+    path: Path,
+    matrix: Matrix,
+    runs: list[TestRun],
+    by_label: dict[str, dict[str, object]],
+    tables: str,
+    plots: dict[str, str],
+    errors: dict[str, str],
+) -> None:
+    scenario = matrix.runs[0].scenario
+    lines = [
+        f'# Braking test {path.parent.name}',
+        '',
+        f'Node graph (plant, wheel-speed sensor, valve actuator, controller, recorder as separate '
+        f'ROS 2 processes, lock-step in simulated time). Scenario: {scenario.initial_speed_kmh:g} '
+        f'-> {scenario.stop_speed_kmh:g} km/h, lever {scenario.lever_pressure_bar:g} bar '
+        f'(rise {scenario.lever_rise_time_s:g} s), ISO 8608 road {scenario.road_class}, seed '
+        f'{scenario.seed}, at most {scenario.max_duration_s:g} s.',
+        '',
+        '## Braking distance, thesis table 3.3',
+        '',
+        tables or '(no run succeeded)',
+        '',
+        "The oracle holds the slip at the tyre's force peak (it reads the true slip, which a bike "
+        'cannot): the limit of this hardware.',
+        '',
+    ]
+    if any(not kpis['window_complete'] for kpis in by_label.values()):
+        lines += ['`*`: the run ended before the window; distance up to its end.', '']
+    if matrix.gains:
+        rows = [
+            [surface, f'{g.k1_mps2:g}', f'{g.k3_mps2:g}', f'{g.release_delay_s:g}', g.source]
+            for surface, g in matrix.gains.items()
+        ]
+        lines += [
+            '## CBM gains (config/cbm_gains.yaml)',
+            '',
+            markdown_table(
+                ['road', 'k1 [m/s^2]', 'k3 [m/s^2]', 'release delay [s]', 'source'], rows
+            ),
+            '',
+        ]
+    for surface in dict.fromkeys(run.surface for run in runs):
+        labels = {run.label: by_label[run.label] for run in runs if run.surface == surface}
+        lines += [f'## {surface}', '', kpi_table(labels), '']
+    if errors:
+        lines += ['## Failed runs', '', *(f'- `{name}`: {error}' for name, error in errors.items())]
+        lines.append('')
+    lines += ['## Plots', '']
+    for caption, file_name in plots.items():
+        lines += [f'![{caption}]({file_name})', '']
+    path.write_text('\n'.join(lines))
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point; see the module docstring for the exit codes."""
+    args = build_parser().parse_args(argv)
+    os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    name = args.name or datetime.now(UTC).strftime('%Y%m%dT%H%M%SZ')
+    output = (args.runs_dir / name).resolve()
+    try:
+        if output.exists():
+            raise ConfigError(f'{output} exists already: choose another --name')
+        matrix = load_matrix(args, output)
+        output.mkdir(parents=True)
+    except (ConfigError, OSError) as error:
+        print(f'{PROG}: error: {error}', file=sys.stderr)
+        return EXIT_BAD_INPUT
+    print(
+        f'{PROG}: {len(matrix.runs)} runs on the node graph ({args.jobs} at a time) -> {output}',
+        flush=True,
+    )
+    stop = threading.Event()
+    previous = signal.signal(signal.SIGTERM, _raise_interrupt)
+    started = time.monotonic()
+    try:
+        outcomes = run_matrix(matrix, args.jobs, stop)
+    except KeyboardInterrupt:
+        print(f'{PROG}: interrupted; every episode process was stopped', file=sys.stderr)
+        return EXIT_INTERRUPTED
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    wall_s = time.monotonic() - started
+    try:
+        summary, tables = analyse(matrix, outcomes, output)
+    except (BagError, ConfigError, OSError, ValueError) as error:
+        print(f'{PROG}: error: analysis failed: {error}', file=sys.stderr)
+        return EXIT_RUN_FAILED
+    print(f'\n{tables}\n' if tables else '')
+    print(
+        f'{PROG}: {len(matrix.runs)} runs in {wall_s:.1f} s wall; summary.json, report.md and '
+        f'plots in {output}'
+    )
+    if summary['errors']:
+        print(f'{PROG}: {len(summary["errors"])} run(s) failed: see {output / "report.md"}')
+        return EXIT_RUN_FAILED
+    return 0
+
+
+def _raise_interrupt(signum: int, frame: object) -> None:
+    """SIGTERM handler: unwind like Ctrl-C, so every episode stops its processes."""
+    raise KeyboardInterrupt
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,102 @@
+"""braking_test, the main job: a reduced matrix (wet only) on the node graph, then its outputs."""
+
+import json
+import subprocess
+from pathlib import Path
+
+import pytest
+from ament_index_python.packages import get_package_prefix
+
+from ebike_abs_tuner import braking_test
+from ebike_abs_tuner.bag_io import read_run_trace
+
+RUN_TIMEOUT_S = 300.0
+PNG_MAGIC = b'\x89PNG\r\n\x1a\n'
+
+
+@pytest.fixture(scope='module')
+def wet_run(tmp_path_factory):
+    """``braking_test --surfaces wet`` as ``make demo`` starts it: (completed process, output)."""
+    runs_dir = tmp_path_factory.mktemp('runs')
+    executable = Path(get_package_prefix('ebike_abs_tuner')) / 'lib/ebike_abs_tuner/braking_test'
+    done = subprocess.run(
+        [str(executable), '--name', 'wet', '--surfaces', 'wet', '--runs-dir', str(runs_dir)],
+        capture_output=True,
+        text=True,
+        timeout=RUN_TIMEOUT_S,
+        check=False,
+    )
+    return done, runs_dir / 'wet'
+
+
+def test_runs_succeed_with_one_progress_line_each(wet_run):
+    done, _ = wet_run
+    assert done.returncode == 0, done.stdout + done.stderr
+    progress = [line for line in done.stdout.splitlines() if line.startswith('[')]
+    assert len(progress) == 3, done.stdout
+    for name in ('wet-abs', 'wet-off', 'wet-oracle'):
+        line = next(line for line in progress if name in line)
+        assert ' m to 8 km/h' in line and 's wall' in line
+
+
+def test_every_run_is_a_readable_bag(wet_run):
+    _, output = wet_run
+    for name in ('wet-abs', 'wet-off', 'wet-oracle'):
+        trace = read_run_trace(output / name / 'bag')
+        assert trace.step[0] == 0 and trace.speed_mps[-1] <= 8.0 / 3.6
+        assert (output / name / 'logs' / 'plant.log').is_file()
+
+
+def test_summary_holds_the_kpis_of_every_run(wet_run):
+    _, output = wet_run
+    summary = json.loads((output / 'summary.json').read_text())
+    assert set(summary['runs']) == {'wet-abs', 'wet-off', 'wet-oracle'}
+    assert summary['errors'] == {}
+    assert summary['gains']['wet']['k1_mps2'] > 0.0
+    assert summary['thesis_table_3_3_m']['wet'] == {'abs_on': 4.22, 'abs_off': 4.5}
+    for run in summary['runs'].values():
+        kpis = run['kpis']
+        assert kpis['stopped'] and 3.0 < kpis['braking_distance_m'] < 10.0
+        assert kpis['window_s'] == 0.85 and kpis['window_complete']
+        # the bag's distance is the one the live observer saw
+        assert kpis['braking_distance_m'] == pytest.approx(run['graph']['braking_distance_m'])
+    assert summary['runs']['wet-off']['kpis']['release_cycles'] == 0
+
+
+def test_plots_and_report(wet_run):
+    done, output = wet_run
+    for name in ('wet_abs_on', 'wet_abs_off', 'wet_oracle', 'wet_comparison'):
+        assert (output / f'{name}.png').read_bytes()[:8] == PNG_MAGIC
+    report = (output / 'report.md').read_text()
+    assert '## Braking distance, thesis table 3.3' in report
+    table = next(line for line in report.splitlines() if line.startswith('| wet '))
+    assert '4.22' in table and '4.50' in table  # thesis numbers next to these runs
+    assert '![wet: comparison](wet_comparison.png)' in report
+    assert table in done.stdout, 'the table is printed at the end'
+
+
+@pytest.mark.parametrize(
+    ('arguments', 'message'),
+    [
+        (['--surfaces', 'mud'], 'unknown surface(s) mud'),
+        (['--surfaces', ','], 'give at least one surface'),
+        (['--jobs', '0'], '0 is not within 1-16'),
+        (['--max-duration-s', '-1'], "'-1' is not within (0, 600] s"),
+        (['--name', '../x'], "'../x' is not a directory name"),
+        (['--frobnicate'], 'unrecognized arguments: --frobnicate'),
+    ],
+)
+def test_bad_arguments_give_one_line_and_exit_2(arguments, message, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        braking_test.main(arguments)
+    assert exit_info.value.code == 2
+    error = capsys.readouterr().err
+    assert error.count('\n') == 1 and message in error, error
+
+
+def test_existing_run_name_is_refused(tmp_path, capsys):
+    (tmp_path / 'taken').mkdir()
+    code = braking_test.main(['--name', 'taken', '--runs-dir', str(tmp_path)])
+    assert code == 2
+    error = capsys.readouterr().err
+    assert error.count('\n') == 1 and 'exists already' in error

@@ -44,6 +44,8 @@ setup(
     entry_points={
         'console_scripts': [
             'analyze = ebike_abs_tuner.analyze:main',
+            'braking_test = ebike_abs_tuner.braking_test:main',
+            'episode_runner = ebike_abs_tuner.episode_runner_node:main',
             'recorder = ebike_abs_tuner.recorder_node:main',
             'simulate = ebike_abs_tuner.simulate:main',
             'tune = ebike_abs_tuner.tune:main',

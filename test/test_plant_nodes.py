@@ -205,9 +205,10 @@ def test_plant_publishes_clock_and_state_and_waits_for_the_valve_state(
     first = peer.wait_state(0)
     assert first.header.stamp.sec == 2 and first.header.stamp.nanosec == 500_000_000
     assert first.speed_mps == pytest.approx(25.0 / 3.6)
-    # eq. 2.15 with the suspension at its flat-road rest: the class-A road is under the tyre
-    assert first.normal_force_n == pytest.approx(399.84 + 1e5 * first.road_height_m)
+    # eq. 2.15: the suspension starts at rest on the class-A road, the tyre at its static load
     assert first.road_height_m != 0.0
+    assert first.unsprung_displacement_m == pytest.approx(first.road_height_m)
+    assert first.normal_force_n == pytest.approx(399.84)
     assert not first.finished and first.hold_valve_open and not first.release_valve_open
     assert spin_until(ros_executor, lambda: len(peer.clock) > 0, TIMEOUT_S)
     assert peer.clock[0].clock == first.header.stamp

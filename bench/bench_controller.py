@@ -23,9 +23,9 @@ from ebike_abs_controller.acceleration_estimator import EstimatorParams
 from ebike_abs_controller.controller import (
     K_RELEASE_COUNT,
     Controller,
-    ControllerSettings,
     controller_step,
     initial_controller_state,
+    load_controller_settings,
 )
 from ebike_abs_plant.jit import njit
 
@@ -67,7 +67,7 @@ def bench_single() -> None:
     slips = -0.05 - 0.1 * np.sin(2.0 * math.pi * 8.0 * times)
     print(f'controller_step, N = 1, called from Python ({SAMPLES} samples, best of {REPEATS}):')
     for kind in ('none', 'cbm', 'bangbang', 'oracle'):
-        controller = Controller(ControllerSettings(surface='wet').controller_params(kind))
+        controller = Controller(load_controller_settings(surface='wet').controller_params(kind))
         controller.step(0.0, 0.0, False)  # compile
 
         def run(controller=controller):
@@ -87,7 +87,7 @@ def bench_batch() -> None:
     times = np.arange(SAMPLES) * PERIOD_S
     omega = np.array([wheel_trace(SAMPLES, phase) for phase in np.linspace(0, 6, EPISODES)])
     slips = np.full(SAMPLES, -0.05)
-    base = ControllerSettings(surface='wet').controller_params('cbm')
+    base = load_controller_settings(surface='wet').controller_params('cbm')
     print(
         f'controller_step inside one jitted loop over N = {EPISODES} episodes '
         f'({SAMPLES} samples, best of {REPEATS}):'

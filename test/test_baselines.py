@@ -12,7 +12,7 @@ from ebike_abs_controller.baselines import (
     oracle_command,
 )
 from ebike_abs_controller.cbm import PHASE_APPLY, PHASE_HOLD, PHASE_PASSIVE, PHASE_RELEASE
-from ebike_abs_controller.controller import Controller, ControllerSettings
+from ebike_abs_controller.controller import Controller, load_controller_settings
 from ebike_abs_plant.config import ConfigError
 from ebike_abs_plant.tyre import TyreCoefficients, friction_coefficient, load_tyre_table
 from ebike_abs_plant.valve_timing import COMMAND_APPLY, COMMAND_HOLD, COMMAND_RELEASE
@@ -58,7 +58,7 @@ def test_oracle_holds_the_slip_in_a_band_around_the_peak(slip, command):
 def test_oracle_target_is_the_magic_formula_peak_of_each_surface():
     # with E = 1, eq. 2.13 is D sin(C atan(atan(B k))): the peak is at atan(B k) = tan(pi / 2C)
     for name, tyre in load_tyre_table().items():
-        params = BaselineParams.for_tyre(tyre)
+        params = BaselineParams.for_tyre(tyre, -0.1, 0.01)
         peak = params.as_array()[LP_PEAK_SLIP]
         mu_peak = friction_coefficient(peak, tyre.as_array())
         for slip in np.linspace(-1.0, 0.0, 101):
@@ -67,13 +67,13 @@ def test_oracle_target_is_the_magic_formula_peak_of_each_surface():
             assert peak == pytest.approx(
                 -math.tan(math.tan(math.pi / (2 * tyre.C))) / tyre.B, abs=1e-5
             )
-        assert params.reference_slip == -0.1
-    dry = BaselineParams.for_tyre(TyreCoefficients(B=10.0, C=1.9, D=1.0, E=0.97))
+        assert (params.reference_slip, params.oracle_band) == (-0.1, 0.01)
+    dry = BaselineParams.for_tyre(TyreCoefficients(B=10.0, C=1.9, D=1.0, E=0.97), -0.1, 0.01)
     assert -0.2 < dry.peak_slip < -0.05
 
 
 def test_none_kind_always_applies_and_is_passive():
-    ctrl = Controller(ControllerSettings(surface='wet').controller_params('none'))
+    ctrl = Controller(load_controller_settings(surface='wet').controller_params('none'))
     for k in range(50):
         assert ctrl.step(k * 1e-3, 20.0 - k, True, -0.9) == COMMAND_APPLY
         assert ctrl.phase == PHASE_PASSIVE
@@ -82,13 +82,13 @@ def test_none_kind_always_applies_and_is_passive():
 
 def test_dispatch_runs_the_baselines_on_the_true_slip():
     slips = [-0.02, -0.05, -0.15, -0.2, -0.11, -0.05, -0.3, math.nan]
-    bangbang = Controller(ControllerSettings(surface='wet').controller_params('bangbang'))
+    bangbang = Controller(load_controller_settings(surface='wet').controller_params('bangbang'))
     commands = [bangbang.step(k * 1e-3, 19.0, True, s) for k, s in enumerate(slips)]
     r, a = COMMAND_RELEASE, COMMAND_APPLY
     assert commands == [a, a, r, r, r, a, r, a]
     assert bangbang.release_count == 2
     assert bangbang.phase == PHASE_APPLY
-    oracle = Controller(ControllerSettings(surface='wet').controller_params('oracle'))
+    oracle = Controller(load_controller_settings(surface='wet').controller_params('oracle'))
     peak = oracle.params.baseline.peak_slip  # wet: -tan(tan(pi / 4.6)) / 9
     assert peak == pytest.approx(-0.1175, abs=1e-4)
     phases = []

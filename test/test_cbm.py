@@ -1,5 +1,6 @@
 """Tests of the CBM boundaries and state machine (thesis section 3.1.1, table 3.1, table 3.4)."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -10,6 +11,8 @@ from ebike_abs_controller.acceleration_estimator import EstimatorParams
 from ebike_abs_controller.baselines import BaselineParams
 from ebike_abs_controller.cbm import (
     B_PHASE,
+    B_REFERENCE_SPEED_MPS,
+    B_REFERENCE_TIME_S,
     B_RELEASE_COUNT,
     PHASE_APPLY,
     PHASE_HOLD,
@@ -31,6 +34,7 @@ from ebike_abs_controller.controller import (
     controller_step,
     initial_controller_state,
     load_controller_settings,
+    load_ros_parameters,
 )
 from ebike_abs_controller.gain_table import (
     SurfaceGains,
@@ -48,6 +52,7 @@ RADIUS_M = 0.3517
 WINDOW = 5
 LAG = (WINDOW - 1) // 2  # estimator group delay in samples
 K1 = K3 = 16.38  # thesis table 3.4, wet
+REFERENCE_DECEL_MPS2 = 12.0
 
 
 def cbm_params(**overrides):
@@ -59,6 +64,7 @@ def cbm_params(**overrides):
         release_delay_s=0.2,
         hold_time_s=0.0,
         min_active_speed_mps=1.0,
+        reference_decel_mps2=REFERENCE_DECEL_MPS2,
         evaluation_period_s=0.0,
         wheel_radius_m=RADIUS_M,
     )
@@ -288,13 +294,88 @@ def test_passive_below_the_minimum_active_speed():
     ctrl = controller()
     commands, phases = run(ctrl, times[:20], omega[:20])
     assert np.all(commands == COMMAND_APPLY) and np.all(phases == PHASE_PASSIVE)
-    # a release in progress also ends when the wheel falls below the minimum speed
+    # a release in progress ends when the reference speed falls below the minimum speed: the
+    # wheel stops at once, v_ref = 19 R - 12 m/s^2 (t - 1 ms) drops below 1 m/s after 473.5 ms
     state = initial_cbm_state(1)
-    params = cbm_params().as_array()
+    params = cbm_params(r_boundaries=['R3']).as_array()
     cbm_update(0, state, 0.0, 19.0, -100.0, 0.0, params)
     assert cbm_update(0, state, 0.001, 19.0, -100.0, 0.0, params) == COMMAND_RELEASE
-    assert cbm_update(0, state, 0.002, 2.0, -100.0, 0.0, params) == COMMAND_APPLY
+    commands = [cbm_update(0, state, k * PERIOD_S, 0.0, 0.0, 0.0, params) for k in range(2, 600)]
+    passive_from = (19.0 * RADIUS_M - 1.0) / REFERENCE_DECEL_MPS2 + 0.001  # 0.4735 s
+    k_passive = 2 + commands.index(COMMAND_APPLY)
+    assert k_passive == math.ceil(passive_from / PERIOD_S)
     assert state[0, B_PHASE] == PHASE_PASSIVE
+
+
+def test_reference_speed_follows_the_wheel_and_falls_at_most_at_the_bound():
+    state = initial_cbm_state(1)
+    params = cbm_params(evaluation_period_s=0.01).as_array()
+    speed_mps = 5.0
+    # first sample: v_ref = omega_hat R
+    cbm_update(0, state, 0.0, speed_mps / RADIUS_M, 0.0, 0.0, params)
+    assert state[0, B_REFERENCE_SPEED_MPS] == pytest.approx(speed_mps, rel=1e-12)
+    # the wheel stops: v_ref falls at 12 m/s^2, updated at every sample (not only evaluations)
+    for k in range(1, 101):
+        cbm_update(0, state, k * PERIOD_S, 0.0, 0.0, 0.0, params)
+        assert state[0, B_REFERENCE_TIME_S] == k * PERIOD_S
+        expected = speed_mps - REFERENCE_DECEL_MPS2 * k * PERIOD_S
+        assert state[0, B_REFERENCE_SPEED_MPS] == pytest.approx(expected, rel=1e-12)
+    # the wheel spins up again above the ramp: v_ref follows it at once
+    cbm_update(0, state, 0.101, 4.5 / RADIUS_M, 0.0, 0.0, params)
+    assert state[0, B_REFERENCE_SPEED_MPS] == pytest.approx(4.5, rel=1e-12)
+
+
+def test_a_wheel_locking_at_20_kmh_keeps_the_cbm_active_and_released():
+    # 20 km/h; from 20 ms the wheel locks: omega R falls linearly to 0 within 50 ms, then stays
+    speed_mps = 20.0 / 3.6
+    times = np.arange(601) * PERIOD_S
+    omega = np.maximum(speed_mps * (1.0 - np.maximum(times - 0.02, 0.0) / 0.05), 0.0) / RADIUS_M
+    ctrl = controller(release_delay_s=0.2)  # ice-like: P1 with R2 (0.2 s) or R3
+    commands, phases, references = [], [], []
+    for t, w in zip(times, omega, strict=True):
+        commands.append(ctrl.step(t, w))
+        phases.append(ctrl.phase)
+        references.append(ctrl.reference_speed_mps)
+    commands, phases, references = np.array(commands), np.array(phases), np.array(references)
+    # P1 releases within a few ms of the lock start (111 m/s^2 > k1)
+    release = first(commands == COMMAND_RELEASE)
+    assert 0.02 < times[release] < 0.03
+    # the wheel's own speed is below the minimum from 62 ms on: the CBM stays active and keeps
+    # the pressure released (R2 ends the release after 0.2 s, R3 never holds on a locked wheel)
+    slow = first(omega * RADIUS_M < 1.0)
+    assert times[slow] == pytest.approx(0.062)
+    assert np.all(phases[release : release + 200] == PHASE_RELEASE)
+    assert phases[release + 200] == PHASE_APPLY and release + 200 > slow + 100
+    # v_ref: the wheel speed until the lock starts, then a ramp falling at exactly 12 m/s^2
+    np.testing.assert_allclose(references[:20], speed_mps, rtol=1e-9)
+    passive = first(phases == PHASE_PASSIVE)
+    np.testing.assert_allclose(
+        np.diff(references[release:passive]), -REFERENCE_DECEL_MPS2 * PERIOD_S, rtol=1e-9
+    )
+    # passive once v_ref < 1 m/s: about 0.38 s after the lock started, not when the wheel stopped
+    assert references[passive] < 1.0 <= references[passive - 1]
+    lock_to_passive_s = (speed_mps - 1.0) / REFERENCE_DECEL_MPS2
+    assert times[passive] == pytest.approx(0.02 + lock_to_passive_s, abs=0.005)
+    assert np.all(commands[passive:] == COMMAND_APPLY)
+
+
+def test_a_bike_slowing_at_5_mps2_goes_passive_below_the_minimum_speed():
+    # a genuine stop: the wheel rolls with the bike, 5 m/s^2 < a_ref, so v_ref = omega_hat R and
+    # the CBM goes passive when the (2 ms late) estimate crosses 1 m/s: 3.0025 - 5 (t - 2 ms) < 1
+    times, omega = rim_trace(0.55, 3.0025, -5.0, [(0.0, 0.0)])
+    ctrl = controller()
+    phases, references, speeds = [], [], []
+    for t, w in zip(times, omega, strict=True):
+        assert ctrl.step(t, w) == COMMAND_APPLY  # 5 m/s^2 < k1: never a release
+        phases.append(ctrl.phase)
+        references.append(ctrl.reference_speed_mps)
+        speeds.append(ctrl.omega_hat_radps * RADIUS_M)
+    np.testing.assert_allclose(references, speeds, rtol=1e-12)
+    phases = np.array(phases)
+    passive = first(phases == PHASE_PASSIVE)
+    assert passive == 403  # t = 403 ms > 402.5 ms
+    assert np.all(phases[1:passive] == PHASE_APPLY) and np.all(phases[passive:] == PHASE_PASSIVE)
+    assert ctrl.release_count == 0
 
 
 def test_evaluation_period_holds_the_command_between_evaluations():
@@ -325,6 +406,8 @@ def test_cbm_params_validation_names_the_bad_value():
         cbm_params(release_delay_s=-0.001)
     with pytest.raises(ConfigError, match='finite'):
         cbm_params(k3_mps2=math.inf)
+    with pytest.raises(ConfigError, match='reference_decel_mps2: 0.0 must be greater than 0'):
+        cbm_params(reference_decel_mps2=0.0)
     assert cbm_params(r_boundaries=['R5', 'R1']).r_mask == 0b10001
 
 
@@ -418,25 +501,71 @@ def test_bad_gain_table_entries_are_refused(tmp_path, entry, message):
 
 def test_settings_file_and_gain_overrides():
     settings = load_controller_settings()
-    assert settings == ControllerSettings(surface='dry')
     params = settings.controller_params('cbm')
     assert params.cbm.k1_mps2 == 16.38 and params.cbm.release_delay_s == 0.001
     assert params.cbm.wheel_radius_m == RADIUS_M  # config/bike.yaml
     assert params.cbm.r_boundaries == ('R2', 'R3')
-    snow = ControllerSettings(surface='snow', k3_mps2=20.0).controller_params('cbm')
+    assert params.cbm.reference_decel_mps2 == REFERENCE_DECEL_MPS2
+    assert params.baseline.reference_slip == -0.1  # thesis section 2.5
+    snow = load_controller_settings(surface='snow', k3_mps2=20.0).controller_params('cbm')
     assert (snow.cbm.k1_mps2, snow.cbm.k3_mps2, snow.cbm.release_delay_s) == (30.43, 20.0, 0.027)
     # all three gains given: the table is not read at all
-    explicit = ControllerSettings(
+    explicit = load_controller_settings(
         gain_table_file='/nonexistent/gains.yaml', k1_mps2=1.0, k3_mps2=2.0, release_delay_s=0.1
     )
     assert explicit.controller_params('cbm').cbm.k1_mps2 == 1.0
     with pytest.raises(ConfigError, match='cannot read config file /nonexistent/gains.yaml'):
-        ControllerSettings(gain_table_file='/nonexistent/gains.yaml').controller_params('cbm')
+        load_controller_settings(gain_table_file='/nonexistent/gains.yaml').controller_params('cbm')
     with pytest.raises(ConfigError, match="unknown surface 'mud'"):
-        ControllerSettings(surface='mud').controller_params('cbm')
+        load_controller_settings(surface='mud').controller_params('cbm')
     with pytest.raises(ConfigError, match="kind 'pid'"):
         settings.controller_params('pid')
     with pytest.raises(ConfigError, match='estimator_window_samples: 1'):
         load_controller_settings(estimator_window_samples=1)
     with pytest.raises(ConfigError, match='unknown key'):
         load_controller_settings(k4_mps2=1.0)
+    with pytest.raises(ConfigError, match='reference_decel_mps2: -1.0 must be greater than 0'):
+        load_controller_settings(reference_decel_mps2=-1.0).controller_params('cbm')
+
+
+def test_the_settings_file_is_the_only_source_of_their_values():
+    # every setting without an "unset" default is in the file, with exactly the file's value
+    parameters = load_ros_parameters()
+    settings = load_controller_settings()
+    for field in dataclasses.fields(ControllerSettings):
+        if field.default is dataclasses.MISSING:
+            value = getattr(settings, field.name)
+            assert field.name in parameters, field.name
+            expected = parameters[field.name]
+            assert value == (tuple(expected) if isinstance(expected, list) else expected)
+        else:
+            assert field.default is None, field.name  # "unset": gain table / bike.yaml
+    with pytest.raises(TypeError, match='missing'):
+        ControllerSettings(surface='wet')  # no duplicated defaults to fall back on
+
+
+@pytest.mark.parametrize(
+    ('edit', 'message'),
+    [
+        (lambda p: p.pop('k2_per_s'), "missing key 'k2_per_s'"),
+        (lambda p: p.update(reference_decel_mps2='fast'), "reference_decel_mps2: .*'fast'"),
+        (lambda p: p.update(min_active_speed_mps=-1.0), 'min_active_speed_mps: -1.0 must be'),
+        (lambda p: p.update(k4_mps2=1.0), r"unknown key\(s\) \['k4_mps2'\]"),
+    ],
+)
+def test_a_bad_settings_file_names_the_file_key_and_value(tmp_path, edit, message):
+    parameters = load_ros_parameters()
+    edit(parameters)
+    path = tmp_path / 'cbm.params.yaml'
+    path.write_text(yaml.safe_dump({'/**': {'ros__parameters': parameters}}))
+    with pytest.raises(ConfigError, match=f'{path}:ros__parameters.*{message}'):
+        load_controller_settings(path)
+
+
+def test_a_settings_file_without_parameters_is_refused(tmp_path):
+    path = tmp_path / 'cbm.params.yaml'
+    path.write_text('cbm: {}\n')
+    with pytest.raises(ConfigError, match=f'{path}: expected "/\\*\\*: ros__parameters'):
+        load_controller_settings(path)
+    with pytest.raises(ConfigError, match=f'cannot read config file {tmp_path}/missing.yaml'):
+        load_controller_settings(tmp_path / 'missing.yaml')

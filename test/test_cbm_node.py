@@ -2,12 +2,14 @@
 
 import dataclasses
 import math
+import shutil
 
 import numpy as np
 import pytest
 import yaml
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from rclpy.exceptions import ParameterUninitializedException
 from rclpy.parameter import Parameter
 from rclpy.qos import qos_profile_sensor_data
 from rosgraph_msgs.msg import Clock
@@ -21,10 +23,12 @@ from ebike_abs_controller.cbm import (
 )
 from ebike_abs_controller.cbm_node import CbmNode, main
 from ebike_abs_controller.controller import (
+    CONTROLLER_PARAMS_FILE,
     NODE_SETTINGS,
     Controller,
     ControllerSettings,
     load_controller_settings,
+    load_ros_parameters,
 )
 from ebike_abs_controller.fault_monitor import (
     FAULT_INVALID_SAMPLE,
@@ -33,9 +37,11 @@ from ebike_abs_controller.fault_monitor import (
     FAULT_SENSOR_TIMEOUT,
 )
 from ebike_abs_controller.reference_controller_node import ReferenceControllerNode
-from ebike_abs_msgs.msg import AbsStatus, PlantState, ValveCommand, WheelSpeed
-from ebike_abs_plant.config import ConfigError
+from ebike_abs_msgs.msg import AbsStatus, PlantState, ValveCommand, ValveState, WheelSpeed
+from ebike_abs_plant.config import CONFIG_DIR_ENV, ConfigError
 from ebike_abs_plant.node_params import seconds_stamp
+from ebike_abs_plant.parameters import load_bike_params
+from ebike_abs_plant.valve_actuator_node import ValveActuatorNode
 from ebike_abs_plant.valve_timing import COMMAND_APPLY, COMMAND_HOLD, COMMAND_RELEASE
 from ros_helpers import private_context, spin_until, wait_for_match
 
@@ -143,7 +149,7 @@ def decelerating_trace(count, decel_mps2=25.0, speed_mps=6.9):
 def test_every_sample_is_answered_like_the_core_controller(cbm_peer):
     peer = cbm_peer(surface='snow')  # k1 = k3 = 30.43 m/s^2, R2 delay 27 ms
     omega = decelerating_trace(80, decel_mps2=35.0)
-    core = Controller(ControllerSettings(surface='snow').controller_params('cbm'))
+    core = Controller(load_controller_settings(surface='snow').controller_params('cbm'))
     expected = [core.step(k * PERIOD_S, w) for k, w in enumerate(omega)]
     got = [peer.send(k, k * PERIOD_S, w).command for k, w in enumerate(omega)]
     assert got == expected
@@ -235,14 +241,70 @@ def test_sensor_dropout_gives_apply_and_a_timeout_fault(cbm_peer):
     assert 'no valid wheel-speed sample for' in status.fault_text
     assert spin_until(peer.executor, lambda: len(peer.commands) > count, 2.0)
     failsafe = peer.commands[count]
-    assert failsafe.command == ValveCommand.APPLY and failsafe.step == 5
+    # it answers no sample: the step after the last answered one, so an actuator acts on it
+    assert failsafe.command == ValveCommand.APPLY and failsafe.step == 6
+    assert failsafe.header.frame_id == 'front_wheel'
     assert 'sensor_timeout_s 0.2' in peer.wait_diagnostic(DiagnosticStatus.ERROR).message
+    # a retransmitted step 5 still gets the answer step 5 had
+    assert peer.send(5, 5 * PERIOD_S, omega[5]).command == ValveCommand.RELEASE
     # samples resume: APPLY until 2 valid samples, then control again
     assert peer.send(6, 0.5, omega[6]).command == ValveCommand.APPLY
     faulted = len(peer.statuses)
     peer.send(7, 0.501, omega[7])
     cleared = peer.wait_status(lambda s: s.fault_code == AbsStatus.FAULT_NONE, since=faulted)
     assert cleared.rejected_sample_count == 0  # a dropout rejects no sample
+
+
+def test_the_valve_actuator_applies_the_timeout_command(cbm_peer, ros_context, ros_executor):
+    peer = cbm_peer(surface='wet', r_boundaries=['R2'], release_delay_s=0.5, sensor_timeout_s=0.2)
+    actuator = ValveActuatorNode(context=ros_context)
+    ros_executor.add_node(actuator)
+    try:
+        states: list[ValveState] = []
+        state_sub = peer.peer.create_subscription(ValveState, 'abs/valve_state', states.append, 10)
+        assert spin_until(ros_executor, lambda: state_sub.get_publisher_count() > 0, 10.0)
+        assert spin_until(
+            ros_executor, lambda: peer.node.count_subscribers('abs/valve_command') >= 2, 10.0
+        )
+        omega = decelerating_trace(10)
+        for k in range(6):
+            peer.send(k, k * PERIOD_S, omega[k])
+        assert spin_until(ros_executor, lambda: any(s.step == 5 for s in states), 5.0)
+        released = next(s for s in states if s.step == 5)
+        assert released.command == ValveCommand.RELEASE and released.release_valve_open
+        # the sensor falls silent: the timeout command is a new step, so the valves apply
+        assert spin_until(ros_executor, lambda: any(s.step == 6 for s in states), 5.0)
+        applied = next(s for s in states if s.step == 6)
+        assert applied.command == ValveCommand.APPLY
+        assert applied.hold_valve_open and not applied.release_valve_open
+        assert actuator.repeat_count == 0 and actuator.stale_count == 0
+        # the sample of that step arrives late: answered APPLY too, a retransmission to the valves
+        assert peer.send(6, 0.5, omega[6]).command == ValveCommand.APPLY
+        assert spin_until(ros_executor, lambda: actuator.repeat_count == 1, 5.0)
+        assert all(s.command == ValveCommand.APPLY for s in states if s.step == 6)
+    finally:
+        ros_executor.remove_node(actuator)
+        actuator.destroy_node()
+
+
+def test_the_late_sample_of_the_timeout_step_is_answered_with_apply(cbm_peer):
+    # bang-bang releases on its first sample, and one valid sample clears the fault: the step the
+    # timeout command answered in advance is still answered APPLY, later steps as controlled
+    peer = cbm_peer(
+        ReferenceControllerNode,
+        PlantState,
+        'plant/state',
+        sensor_timeout_s=0.2,
+        fault_recovery_samples=1,
+    )
+    assert peer.send(0, 0.0, -0.5).command == ValveCommand.RELEASE
+    count = len(peer.commands)
+    peer.wait_status(lambda s: s.fault_code == AbsStatus.FAULT_SENSOR_TIMEOUT, 5.0)
+    assert spin_until(peer.executor, lambda: len(peer.commands) > count, 2.0)
+    assert (peer.commands[count].step, peer.commands[count].command) == (1, ValveCommand.APPLY)
+    assert peer.send(1, 0.5, -0.5).command == ValveCommand.APPLY
+    assert not peer.node.fault_monitor.faulted
+    assert peer.send(2, 0.501, -0.5).command == ValveCommand.RELEASE
 
 
 def test_timeout_runs_on_simulated_time(cbm_peer):
@@ -282,6 +344,8 @@ def test_timeout_runs_on_simulated_time(cbm_peer):
         ('p_boundary', 'P9', r"p_boundary = 'P9' is not one of \['P1', 'P2', 'P3'\]"),
         ('status_rate_hz', 0.0, 'status_rate_hz = 0.0 is out of its range'),
         ('k1_mps2', 0.0, 'k1_mps2: 0.0 must be greater than 0'),
+        ('reference_decel_mps2', 150.0, r'reference_decel_mps2 = 150.0 .*range \[0.0, 100.0\]'),
+        ('reference_decel_mps2', 0.0, 'reference_decel_mps2: 0.0 must be greater than 0'),
         ('r_boundaries', ['R2', 'R7'], "r_boundaries \\['R2', 'R7'\\] must be"),
         ('surface', 'mud', r"unknown surface 'mud'.*\['dry', 'ice', 'snow', 'wet'\]"),
     ],
@@ -410,10 +474,121 @@ def test_params_file_starts_the_node_with_the_batch_runner_settings(repo_root):
         try:
             assert node.controller.params == load_controller_settings().controller_params('cbm')
             declared = set(node.list_parameters([], 0).names)
-            in_file = set(yaml.safe_load(path.read_text())['/**']['ros__parameters'])
-            assert in_file <= declared
             # the node-only keys the batch runner leaves out are exactly the node's own
             node_only = declared - {f.name for f in dataclasses.fields(ControllerSettings)}
             assert node_only - {'start_type_description_service'} == set(NODE_SETTINGS)
         finally:
             node.destroy_node()
+
+
+def declared_values(node):
+    """Declared parameter name -> value (None while unset)."""
+    values = {}
+    for name in node.list_parameters([], 0).names:
+        try:
+            values[name] = node.get_parameter(name).value
+        except ParameterUninitializedException:
+            values[name] = None
+    return values
+
+
+def test_declared_defaults_are_the_values_of_the_installed_params_file(ros_context):
+    in_file = load_ros_parameters()
+    declared_by = {}
+    for node_class in (CbmNode, ReferenceControllerNode):
+        node = node_class(context=ros_context)  # no --params-file, no -p
+        try:
+            values = declared_values(node)
+        finally:
+            node.destroy_node()
+        for name, value in values.items():
+            declared_by.setdefault(name, value)
+            if name in in_file:
+                expected = in_file[name]
+                assert value == expected and type(value) is type(expected), name
+        if node_class is CbmNode:
+            assert values['k1_mps2'] is None and values['release_delay_s'] is None
+            assert values['wheel_radius_m'] == load_bike_params().vehicle.wheel_radius_m
+    # every key of the file is a parameter of one of the controller nodes
+    assert set(in_file) <= set(declared_by)
+
+
+@pytest.fixture
+def config_copy(repo_root, tmp_path, monkeypatch):
+    """A copy of config/ the nodes read instead of the installed files; its params file path."""
+    directory = tmp_path / 'config'
+    shutil.copytree(repo_root / 'config', directory)
+    monkeypatch.setenv(CONFIG_DIR_ENV, str(directory))
+    return directory / CONTROLLER_PARAMS_FILE
+
+
+def test_an_edited_params_file_changes_the_declared_defaults(ros_context, config_copy):
+    data = yaml.safe_load(config_copy.read_text())
+    parameters = data['/**']['ros__parameters']
+    edits = {
+        'k2_per_s': 3.25,
+        'reference_decel_mps2': 9.0,
+        'hold_time_s': 0.002,
+        'k1_mps2': 21.0,
+        'r_boundaries': ['R3'],
+        'sensor_timeout_s': 0.125,
+        'fault_recovery_samples': 7,
+        'status_rate_hz': 20.0,
+    }
+    parameters.update(edits)
+    config_copy.write_text(yaml.safe_dump(data))
+    node = CbmNode(context=ros_context)
+    try:
+        values = declared_values(node)
+        assert {name: values[name] for name in edits} == edits
+        cbm = node.controller.params.cbm
+        assert (cbm.k1_mps2, cbm.k2_per_s, cbm.reference_decel_mps2) == (21.0, 3.25, 9.0)
+        assert cbm.k3_mps2 == 16.38  # still the dry entry of the gain table
+        assert node.fault_monitor.settings.fault_recovery_samples == 7
+    finally:
+        node.destroy_node()
+
+
+def test_params_file_and_p_override_the_defaults(ros_context, tmp_path):
+    path = tmp_path / 'override.yaml'
+    path.write_text(
+        yaml.safe_dump({'/**': {'ros__parameters': {'k2_per_s': 3.0, 'hold_time_s': 0.004}}})
+    )
+    args = ['--ros-args', '--params-file', str(path), '-p', 'k2_per_s:=4.0']
+    with private_context(args) as context:
+        node = CbmNode(context=context)
+        try:
+            cbm = node.controller.params.cbm
+            assert (cbm.k2_per_s, cbm.hold_time_s) == (4.0, 0.004)
+            assert cbm.k5_mps2 == load_ros_parameters()['k5_mps2']  # not overridden
+        finally:
+            node.destroy_node()
+
+
+@pytest.mark.parametrize(
+    ('edit', 'message'),
+    [
+        (lambda p: p.pop('k2_per_s'), "ros__parameters: missing key 'k2_per_s'"),
+        (lambda p: p.pop('status_rate_hz'), r"missing key\(s\) \['status_rate_hz'\]"),
+        (lambda p: p.update(k5_mps2='high'), "k5_mps2: expected a number, got 'high'"),
+        (lambda p: p.update(reference_decel_mps2=0.0), 'reference_decel_mps2: 0.0 must be'),
+        (lambda p: p.update(fault_recovery_samples=0), 'fault_recovery_samples: 0 must be'),
+        (lambda p: p.update(status_rate_hz=5000.0), r'status_rate_hz: 5000.0 is not a number'),
+        (lambda p: p.update(k6_mps2=1.0), r"unknown key\(s\) \['k6_mps2'\]"),
+    ],
+)
+def test_an_invalid_params_file_stops_the_node_with_a_clear_error(
+    ros_context, config_copy, edit, message
+):
+    data = yaml.safe_load(config_copy.read_text())
+    edit(data['/**']['ros__parameters'])
+    config_copy.write_text(yaml.safe_dump(data))
+    with pytest.raises(ConfigError, match=f'{config_copy}.*{message}'):
+        CbmNode(context=ros_context)
+
+
+def test_a_missing_params_file_stops_the_node_with_a_clear_error(ros_context, config_copy):
+    config_copy.unlink()
+    with pytest.raises(ConfigError, match=f'cannot read config file {config_copy}: No such file'):
+        CbmNode(context=ros_context)
+    assert main([]) == 2

@@ -18,7 +18,7 @@ PERIOD_S = 1e-3
 
 
 def monitor(timeout_s=0.05, recovery=3):
-    return FaultMonitor(FaultSettings(sensor_timeout_s=timeout_s, recovery_samples=recovery))
+    return FaultMonitor(FaultSettings(sensor_timeout_s=timeout_s, fault_recovery_samples=recovery))
 
 
 def feed(mon, first_step, count, omega=20.0, valid=True):
@@ -128,9 +128,9 @@ def test_reset_keeps_the_rejected_count():
 @pytest.mark.parametrize(
     ('settings', 'message'),
     [
-        ({'sensor_timeout_s': 0.0, 'recovery_samples': 3}, 'sensor_timeout_s: 0.0'),
-        ({'sensor_timeout_s': 0.05, 'recovery_samples': 0}, 'recovery_samples: 0'),
-        ({'sensor_timeout_s': math.inf, 'recovery_samples': 3}, 'finite'),
+        ({'sensor_timeout_s': 0.0, 'fault_recovery_samples': 3}, 'sensor_timeout_s: 0.0'),
+        ({'sensor_timeout_s': 0.05, 'fault_recovery_samples': 0}, 'fault_recovery_samples: 0'),
+        ({'sensor_timeout_s': math.inf, 'fault_recovery_samples': 3}, 'finite'),
     ],
 )
 def test_bad_settings_name_the_value(settings, message):

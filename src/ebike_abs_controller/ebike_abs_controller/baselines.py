@@ -3,8 +3,8 @@
 * **none**: ABS off, always APPLY (the rider's lever pressure reaches the caliper); dispatched by
   :func:`ebike_abs_controller.controller.controller_step` without a kernel of its own.
 * **bang-bang** (thesis eq. 2.17, ``dP/dt = -K sign(sigma_r - sigma)``, section 2.5): RELEASE while
-  the slip is more negative than the reference ``sigma_r = -0.1``, APPLY otherwise. Through the
-  valves, RELEASE and APPLY are the two pressure rates ``-K`` and ``+K`` of eq. 2.17.
+  the slip is more negative than the reference ``sigma_r`` (thesis: -0.1), APPLY otherwise.
+  Through the valves, RELEASE and APPLY are the two pressure rates ``-K`` and ``+K`` of eq. 2.17.
 * **ideal peak-slip oracle**: holds the slip at the tyre's force peak ``s*`` (from the Magic
   Formula coefficients, :meth:`ebike_abs_plant.tyre.TyreCoefficients.peak`) with a band
   ``b`` around it: RELEASE while ``slip < s* - b`` (past the peak, toward lock-up), APPLY while
@@ -27,8 +27,6 @@ from ebike_abs_plant.config import bounded
 from ebike_abs_plant.jit import njit
 from ebike_abs_plant.tyre import TyreCoefficients
 from ebike_abs_plant.valve_timing import COMMAND_APPLY, COMMAND_HOLD, COMMAND_RELEASE
-
-THESIS_REFERENCE_SLIP = -0.1  # section 2.5, from the thesis's ref. [12]
 
 # parameter vector indices
 LP_REFERENCE_SLIP = 0
@@ -60,12 +58,12 @@ class BaselineParams:
 
     @classmethod
     def for_tyre(
-        cls,
-        tyre: TyreCoefficients,
-        reference_slip: float = THESIS_REFERENCE_SLIP,
-        oracle_band: float = 0.01,
+        cls, tyre: TyreCoefficients, reference_slip: float, oracle_band: float
     ) -> BaselineParams:
-        """Settings whose oracle target is the force peak of ``tyre`` (eq. 2.13)."""
+        """Settings whose oracle target is the force peak of ``tyre`` (eq. 2.13).
+
+        ``reference_slip`` and ``oracle_band`` as the attributes (values: ``cbm.params.yaml``).
+        """
         peak_slip, _ = tyre.peak()
         return cls(reference_slip=reference_slip, peak_slip=peak_slip, oracle_band=oracle_band)
 

@@ -26,19 +26,37 @@ R4 and R5 therefore only count after ``omega_ddot > 0`` has been seen in the cur
 i.e. once the wheel has started to recover; they then end the release when that recovery passes
 its peak acceleration (R4), optionally only once the acceleration has fallen below k5 (R5).
 
+Reference speed (passive check): the CBM is active only above ``min_active_speed_mps``, but
+that speed must be the *bike's*, not the wheel's: a wheel locking at speed has ``omega R`` near 0
+exactly when the CBM must release. As production ABS does, the bike speed is estimated from the
+wheel speed alone, at every sample ``t_k``::
+
+    v_ref(t_k) = max(omega_hat(t_k) R, v_ref(t_k-1) - a_ref (t_k - t_k-1))
+
+with ``a_ref = reference_decel_mps2`` an upper bound of the bike's deceleration. While braking
+the wheel turns no faster than the bike rolls (slip <= 0, eq. 2.9) and the bike slows by at most
+``a_ref``, so (up to the errors of ``omega_hat``) ``v_ref`` is a lower bound of the bike speed:
+the wheel speed while the tyre grips, and a ramp falling at ``a_ref`` from the last gripping
+speed while the wheel is locked or slipping deeply. The default, 12 m/s^2 (about 1.2 g), is
+above anything this bike can do: it pitches over at ``(1 - lambda) L / h_G g`` = 0.75 g
+(table 2.3) and the dry tyre peaks at ``D = 1.0`` (table 2.2). A larger ``a_ref`` makes the CBM
+go passive sooner after a lock-up (the limit: the wheel speed itself), a smaller one keeps it
+active longer after a genuine stop.
+
 State machine, one transition per evaluation::
 
-    PASSIVE --(omega R >= min_active_speed_mps)--> APPLY
+    PASSIVE --(v_ref >= min_active_speed_mps)--> APPLY
     APPLY   --(P)--> RELEASE                      (release count + 1)
     RELEASE --(R)--> HOLD if hold_time_s > 0, else APPLY
     HOLD    --(P)--> RELEASE; --(hold_time_s elapsed)--> APPLY
-    any     --(omega R < min_active_speed_mps)--> PASSIVE
+    any     --(v_ref < min_active_speed_mps)--> PASSIVE
 
 Commands: PASSIVE and APPLY -> APPLY, RELEASE -> RELEASE, HOLD -> HOLD (constants of
 :mod:`ebike_abs_plant.valve_timing`, equal to ``ebike_abs_msgs/ValveCommand``). Phases equal the
 ``PHASE_*`` constants of ``ebike_abs_msgs/AbsStatus``; PHASE_FAULT is set by the node's fail-safe,
 never by this kernel. With ``evaluation_period_s > 0`` the boundaries are evaluated only when at
-least that long has passed since the last evaluation; in between the last command is repeated.
+least that long has passed since the last evaluation; in between the last command is repeated
+(``v_ref`` is still updated at every sample).
 
 State of episode ``i``: one row of shape (CBM_STATE_COUNT,), columns ``B_*``; parameters: a vector
 built by :meth:`CbmParams.as_array`, indices ``BP_*``.
@@ -85,7 +103,8 @@ BP_HOLD_TIME_S = 7
 BP_MIN_ACTIVE_SPEED_MPS = 8
 BP_EVALUATION_PERIOD_S = 9
 BP_WHEEL_RADIUS_M = 10
-CBM_PARAM_COUNT = 11
+BP_REFERENCE_DECEL_MPS2 = 11
+CBM_PARAM_COUNT = 12
 
 # state columns
 B_PHASE = 0
@@ -94,7 +113,9 @@ B_PHASE_START_S = 2  # when the current phase was entered
 B_RELEASE_COUNT = 3  # RELEASE phases entered
 B_LAST_EVALUATION_S = 4
 B_RECOVERING = 5  # 1.0 once omega_ddot > 0 was seen in the current release (arms R4, R5)
-CBM_STATE_COUNT = 6
+B_REFERENCE_SPEED_MPS = 6  # v_ref, the bike-speed estimate of the passive check
+B_REFERENCE_TIME_S = 7  # sample time v_ref refers to (-inf: no sample yet)
+CBM_STATE_COUNT = 8
 
 _TIME_EPS_S = 1e-9
 
@@ -118,7 +139,10 @@ class CbmParams:
     hold_time_s : float
         HOLD phase after a release ends (0: straight back to APPLY).
     min_active_speed_mps : float
-        Below this wheel circumferential speed ``omega R`` the CBM is PASSIVE (APPLY).
+        Below this reference speed ``v_ref`` the CBM is PASSIVE (APPLY).
+    reference_decel_mps2 : float
+        ``a_ref``: the bound of the bike's deceleration ``v_ref`` falls at while the wheel is
+        slower than it (module docstring) [m/s^2].
     evaluation_period_s : float
         Boundaries are evaluated at most this often (0: every sample).
     wheel_radius_m : float
@@ -136,6 +160,7 @@ class CbmParams:
     release_delay_s: float = bounded(0.0, 10.0)
     hold_time_s: float = bounded(0.0, 10.0)
     min_active_speed_mps: float = bounded(0.0, 100.0)
+    reference_decel_mps2: float = bounded(0.0, 100.0, strict_min=True)
     evaluation_period_s: float = bounded(0.0, 1.0)
     wheel_radius_m: float = bounded(0.0, 10.0, strict_min=True)
     p_boundary: str = 'P1'
@@ -175,18 +200,52 @@ class CbmParams:
         values[BP_RELEASE_DELAY_S] = self.release_delay_s
         values[BP_HOLD_TIME_S] = self.hold_time_s
         values[BP_MIN_ACTIVE_SPEED_MPS] = self.min_active_speed_mps
+        values[BP_REFERENCE_DECEL_MPS2] = self.reference_decel_mps2
         values[BP_EVALUATION_PERIOD_S] = self.evaluation_period_s
         values[BP_WHEEL_RADIUS_M] = self.wheel_radius_m
         return values
 
 
 def initial_cbm_state(count: int) -> np.ndarray:
-    """CBM state of shape (count, CBM_STATE_COUNT): PASSIVE, APPLY, nothing evaluated yet."""
+    """CBM state of shape (count, CBM_STATE_COUNT): PASSIVE, APPLY, nothing evaluated yet.
+
+    ``v_ref`` is 0 and refers to ``t = -inf``, so the first sample sets it to ``omega_hat R``.
+    """
     state = np.zeros((count, CBM_STATE_COUNT))
     state[:, B_PHASE] = PHASE_PASSIVE
     state[:, B_COMMAND] = COMMAND_APPLY
     state[:, B_LAST_EVALUATION_S] = -np.inf
+    state[:, B_REFERENCE_TIME_S] = -np.inf
     return state
+
+
+@njit
+def update_reference_speed(row, time_s, omega_hat, params):
+    """Update the reference speed ``v_ref`` of the passive check (see the module docstring).
+
+    Parameters
+    ----------
+    row : (CBM_STATE_COUNT,) float64
+        CBM state of one episode; ``B_REFERENCE_SPEED_MPS`` and ``B_REFERENCE_TIME_S`` updated.
+    time_s : float
+        Sample time; ``v_ref - a_ref (time_s - t_prev)`` decays from the previous sample's.
+    omega_hat : float
+        Estimated wheel speed [rad/s].
+    params : (CBM_PARAM_COUNT,) float64
+        From :meth:`CbmParams.as_array` (``a_ref``, ``R``).
+
+    Returns
+    -------
+    float
+        ``v_ref = max(omega_hat R, v_ref(t_prev) - a_ref (time_s - t_prev))`` [m/s]. On the
+        first sample ``t_prev = -inf`` and ``a_ref > 0``: ``v_ref = omega_hat R``.
+    """
+    elapsed_s = time_s - row[B_REFERENCE_TIME_S]
+    decayed_mps = row[B_REFERENCE_SPEED_MPS] - params[BP_REFERENCE_DECEL_MPS2] * elapsed_s
+    reference_mps = max(omega_hat * params[BP_WHEEL_RADIUS_M], decayed_mps)
+    row[B_REFERENCE_SPEED_MPS] = reference_mps
+    row[B_REFERENCE_TIME_S] = time_s
+    return reference_mps
 
 
 @njit
@@ -241,7 +300,7 @@ def cbm_update(i, state, time_s, omega_hat, omega_dot, omega_ddot, params):
     state : (N, CBM_STATE_COUNT) float64
         CBM states, updated in place (columns ``B_*``).
     time_s : float
-        Time of the wheel-speed sample being answered.
+        Time of the wheel-speed sample being answered (increasing from call to call).
     omega_hat, omega_dot, omega_ddot : float
         Estimated wheel speed [rad/s], acceleration [rad/s^2] and jerk [rad/s^3].
     params : (CBM_PARAM_COUNT,) float64
@@ -253,12 +312,13 @@ def cbm_update(i, state, time_s, omega_hat, omega_dot, omega_ddot, params):
         COMMAND_APPLY, COMMAND_HOLD or COMMAND_RELEASE.
     """
     row = state[i]
+    reference_mps = update_reference_speed(row, time_s, omega_hat, params)
     period = params[BP_EVALUATION_PERIOD_S]
     if period > 0.0 and time_s - row[B_LAST_EVALUATION_S] + _TIME_EPS_S < period:
         return int(row[B_COMMAND])
     row[B_LAST_EVALUATION_S] = time_s
     phase = int(row[B_PHASE])
-    if omega_hat * params[BP_WHEEL_RADIUS_M] < params[BP_MIN_ACTIVE_SPEED_MPS]:
+    if reference_mps < params[BP_MIN_ACTIVE_SPEED_MPS]:
         if phase != PHASE_PASSIVE:
             _enter(row, PHASE_PASSIVE, time_s)
     elif phase == PHASE_PASSIVE:

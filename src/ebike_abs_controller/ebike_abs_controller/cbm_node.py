@@ -17,20 +17,29 @@ sample for ``sensor_timeout_s`` (checked by a timer on the node's clock, so with
 ``use_sim_time`` the timeout is in simulated time) raises a fault: the node commands APPLY (plain
 rider braking), reports the fault with its reason on ``abs/status`` (phase FAULT) and
 ``/diagnostics`` (level ERROR), counts rejected samples and restarts the controller; the fault
-clears after ``fault_recovery_samples`` valid samples. On a timeout it also publishes one APPLY
-command at once, stamped now and carrying the last answered step (a lock-step peer sees a
-retransmission; a modulator driver acting on the newest command de-energises its valves).
+clears after ``fault_recovery_samples`` valid samples.
+
+Timeout command: on a timeout the node also publishes one APPLY command at once, stamped now. It
+answers *no* sample: it carries ``step`` = last answered step + 1, the step the node is waiting
+for, so a lock-step consumer (the ``valve_actuator``: same step = retransmission, older = stale,
+newer = act) applies it instead of ignoring it as a retransmission. Should that sample arrive
+later, it is used (estimate, fault recovery) but answered with APPLY again, the command already
+given for its step: every consumer sees one command per step.
 
 Lock-step stream (as the plant nodes): a sample with the step just answered is answered again
 with the same command, touching nothing; a step going back to 0 (a new episode) resets the
 controller and the fault monitor (the rejected-sample count is kept).
 
-Parameters: :class:`~ebike_abs_controller.controller.ControllerSettings` (defaults and ranges from
-there, the gains from the ``surface`` entry of the gain table unless ``k1_mps2``, ``k3_mps2`` or
-``release_delay_s`` are set), ``sensor_timeout_s``, ``fault_recovery_samples`` and (read-only)
-``status_rate_hz``; see ``config/cbm.params.yaml``. An out-of-range value fails at declaration
-(the node does not start, exit code 2); a run-time change is validated as a whole and refused
-with the reason when the resulting controller would be invalid.
+Parameters: the fields of :class:`~ebike_abs_controller.controller.ControllerSettings` (ranges
+from there, the gains from the ``surface`` entry of the gain table unless ``k1_mps2``,
+``k3_mps2`` or ``release_delay_s`` are set), ``sensor_timeout_s``, ``fault_recovery_samples`` and
+(read-only) ``status_rate_hz``. Their defaults are the values of the installed
+``config/cbm.params.yaml`` (:func:`load_node_defaults`), the file the batch runner reads too, so
+``ros2 run`` without ``--params-file`` runs the same controller; ``--params-file`` and ``-p``
+override them as usual. A missing or invalid file, or an out-of-range value, fails at declaration
+with an error naming the file or parameter and the value (the node does not start, exit code
+2); a run-time change is validated as a whole and refused with the reason when the resulting
+controller would be invalid.
 """
 
 from __future__ import annotations
@@ -40,6 +49,8 @@ import math
 import re
 import sys
 from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import rclpy
@@ -62,6 +73,9 @@ from ebike_abs_controller.controller import (
     Controller,
     ControllerParams,
     ControllerSettings,
+    controller_params_path,
+    load_ros_parameters,
+    settings_from_parameters,
 )
 from ebike_abs_controller.fault_monitor import FAULT_NAMES, FaultMonitor, FaultSettings
 from ebike_abs_msgs.msg import AbsStatus, ValveCommand, WheelSpeed
@@ -83,6 +97,7 @@ from ebike_abs_plant.parameters import load_bike_params
 from ebike_abs_plant.valve_timing import COMMAND_APPLY, COMMAND_NAMES
 
 NODE_NAME = 'cbm'
+STATUS_RATE_MIN_HZ = 0.1
 STATUS_RATE_MAX_HZ = 1000.0
 WATCHDOG_CHECKS_PER_TIMEOUT = 4  # the timeout is detected within 1.25 sensor_timeout_s
 
@@ -98,7 +113,10 @@ DESCRIPTIONS = {
     'p_boundary': 'prediction boundary of table 3.1',
     'r_boundaries': 'reselection boundaries of table 3.1; a release ends when any holds',
     'hold_time_s': 'HOLD after a release before APPLY, s (0: straight to APPLY)',
-    'min_active_speed_mps': 'below this wheel speed omega R the CBM is passive (APPLY), m/s',
+    'min_active_speed_mps': 'below this reference speed v_ref the CBM is passive (APPLY), m/s',
+    'reference_decel_mps2': (
+        'bound of the bike deceleration: v_ref = max(omega R, v_ref - a dt), m/s^2'
+    ),
     'evaluation_period_s': 'boundaries evaluated at most this often, s (0: every sample)',
     'wheel_radius_m': 'wheel radius R, m (default: config/bike.yaml)',
     'estimator_window_samples': 'least-squares window M of the acceleration estimate, samples',
@@ -118,16 +136,73 @@ CBM_SETTINGS = (
     'r_boundaries',
     'hold_time_s',
     'min_active_speed_mps',
+    'reference_decel_mps2',
     'evaluation_period_s',
     'wheel_radius_m',
     'estimator_window_samples',
 )
-# node parameter -> FaultSettings field
-FAULT_PARAMETERS = {
-    'sensor_timeout_s': 'sensor_timeout_s',
-    'fault_recovery_samples': 'recovery_samples',
-}
+# node parameters that are the fields of FaultSettings
+FAULT_PARAMETERS = tuple(field.name for field in dataclasses.fields(FaultSettings))
 CHOICES = {'p_boundary': P_BOUNDARIES}
+
+
+@dataclass(frozen=True)
+class NodeDefaults:
+    """Declaration defaults of the controller nodes, read from a parameters file.
+
+    Attributes
+    ----------
+    path : Path
+        The file (normally the installed ``config/cbm.params.yaml``).
+    settings : ControllerSettings
+        Its controller settings.
+    fault : FaultSettings
+        Its ``sensor_timeout_s`` and ``fault_recovery_samples``.
+    status_rate_hz : float
+        Its ``status_rate_hz``.
+    """
+
+    path: Path
+    settings: ControllerSettings
+    fault: FaultSettings
+    status_rate_hz: float
+
+
+def load_node_defaults(path: str | Path | None = None) -> NodeDefaults:
+    """Read and check the parameter defaults of the controller nodes.
+
+    Parameters
+    ----------
+    path : str or Path, optional
+        A ROS 2 parameters file; default: the installed ``config/cbm.params.yaml``.
+
+    Raises
+    ------
+    ConfigError
+        The file is missing or not YAML, or a key is missing, unknown, of the wrong type or out
+        of range (the message names the file, the key and the value).
+    """
+    path = Path(path) if path is not None else controller_params_path()
+    parameters = load_ros_parameters(path)
+    where = f'{path}:ros__parameters'
+    missing = [name for name in (*FAULT_PARAMETERS, 'status_rate_hz') if name not in parameters]
+    if missing:
+        raise ConfigError(f'{where}: missing key(s) {missing}')
+    settings = settings_from_parameters(parameters, where)
+    fault = from_mapping(
+        FaultSettings, {name: parameters[name] for name in FAULT_PARAMETERS}, where
+    )
+    rate_hz = parameters['status_rate_hz']
+    if (
+        isinstance(rate_hz, bool)
+        or not isinstance(rate_hz, (int, float))
+        or not STATUS_RATE_MIN_HZ <= rate_hz <= STATUS_RATE_MAX_HZ
+    ):
+        raise ConfigError(
+            f'{where}.status_rate_hz: {rate_hz!r} is not a number within '
+            f'[{STATUS_RATE_MIN_HZ}, {STATUS_RATE_MAX_HZ}] Hz'
+        )
+    return NodeDefaults(path, settings, fault, float(rate_hz))
 
 
 def _bounds(cls: type, field_name: str) -> tuple[float | None, float | None]:
@@ -172,6 +247,7 @@ class AbsControllerNode(Node):
         **node_options: Any,
     ) -> None:
         super().__init__(node_name, **node_options)
+        self._defaults = load_node_defaults()
         self._settings_names = settings
         self._extra_names = tuple(spec.name for spec in extra_specs)
         self._specs = {spec.name: spec for spec in self._scalar_specs(settings) + extra_specs}
@@ -183,7 +259,9 @@ class AbsControllerNode(Node):
         self._monitor = FaultMonitor(fault_settings)
         self._pending: tuple[ControllerParams, FaultSettings] | None = None
         self._last_step: int | None = None
-        self._last_command: ValveCommand | None = None
+        self._last_answer: ValveCommand | None = None  # the command answering _last_step
+        self._last_command: ValveCommand | None = None  # the last one published
+        self._failsafe_step: int | None = None  # step the timeout command answered in advance
         self._last_speed_radps = math.nan
         self._last_fault_code = self._monitor.fault_code
         self._controller.step(0.0, 0.0, False)  # compile the kernel before the first sample
@@ -199,17 +277,17 @@ class AbsControllerNode(Node):
 
     # --- parameters -------------------------------------------------------------------------
 
-    @staticmethod
-    def _scalar_specs(settings: tuple[str, ...]) -> list[ParameterSpec]:
-        defaults = ControllerSettings()
-        fault_defaults = FaultSettings()
+    def _scalar_specs(self, settings: tuple[str, ...]) -> list[ParameterSpec]:
+        """Specs of the scalar parameters, defaults from the parameters file (typed values)."""
+        defaults = self._defaults.settings
         specs = []
         for name in settings:
             if name in GAIN_NAMES or name == 'r_boundaries':
                 continue  # declared by _declare_special
             default = getattr(defaults, name)
             if name == 'wheel_radius_m':
-                default = load_bike_params().vehicle.wheel_radius_m
+                if default is None:
+                    default = load_bike_params().vehicle.wheel_radius_m
                 bounds = _bounds(CbmParams, name)
             elif isinstance(default, str):
                 bounds = (None, None)
@@ -218,23 +296,26 @@ class AbsControllerNode(Node):
             specs.append(
                 ParameterSpec(name, default, DESCRIPTIONS[name], *bounds, CHOICES.get(name, ()))
             )
-        for name, field_name in FAULT_PARAMETERS.items():
+        for name in FAULT_PARAMETERS:
             specs.append(
                 ParameterSpec(
                     name,
-                    getattr(fault_defaults, field_name),
+                    getattr(self._defaults.fault, name),
                     DESCRIPTIONS[name],
-                    *_bounds(FaultSettings, field_name),
+                    *_bounds(FaultSettings, name),
                 )
             )
         return specs
 
     def _declare_special(self, settings: tuple[str, ...]) -> None:
-        """Declare the optional gains (statically typed, unset) and the R-boundary list."""
+        """Declare the optional gains (typed; unset unless the file sets them) and r_boundaries."""
         for name in GAIN_NAMES:
             if name in settings:
+                default = getattr(self._defaults.settings, name)
                 self._declare_checked(
-                    name, Parameter.Type.DOUBLE, _ranged_descriptor(name, _bounds(CbmParams, name))
+                    name,
+                    Parameter.Type.DOUBLE if default is None else default,
+                    _ranged_descriptor(name, _bounds(CbmParams, name)),
                 )
         if 'r_boundaries' in settings:
             descriptor = ParameterDescriptor(
@@ -243,15 +324,20 @@ class AbsControllerNode(Node):
                 description=f'{DESCRIPTIONS["r_boundaries"]} (any of: {", ".join(R_BOUNDARIES)})',
             )
             self._declare_checked(
-                'r_boundaries', list(ControllerSettings().r_boundaries), descriptor
+                'r_boundaries', list(self._defaults.settings.r_boundaries), descriptor
             )
 
     def _declare_status_rate(self) -> float:
+        default_hz = self._defaults.status_rate_hz
         descriptor = ParameterSpec(
-            'status_rate_hz', 50.0, DESCRIPTIONS['status_rate_hz'], 0.1, STATUS_RATE_MAX_HZ
+            'status_rate_hz',
+            default_hz,
+            DESCRIPTIONS['status_rate_hz'],
+            STATUS_RATE_MIN_HZ,
+            STATUS_RATE_MAX_HZ,
         ).descriptor()
         descriptor.read_only = True
-        return float(self._declare_checked('status_rate_hz', 50.0, descriptor).value)
+        return float(self._declare_checked('status_rate_hz', default_hz, descriptor).value)
 
     def _declare_checked(self, name: str, value: Any, descriptor: ParameterDescriptor) -> Parameter:
         """Declare one parameter; a refused override is a ParameterError naming the value."""
@@ -289,19 +375,20 @@ class AbsControllerNode(Node):
         return 'cbm'
 
     def _build(self, values: Mapping[str, Any]) -> tuple[ControllerParams, FaultSettings]:
-        """Controller and fault settings from parameter values; ConfigError if invalid."""
+        """Controller and fault settings from parameter values; ConfigError if invalid.
+
+        Settings this node does not declare (e.g. the reference controllers' for ``cbm``) keep
+        the parameters file's values.
+        """
         where = f'{self.get_name()} parameters'
         for name, spec in self._specs.items():
             spec.check(values[name])
-        settings = {name: values[name] for name in self._settings_names}
-        if 'r_boundaries' in settings:
-            settings['r_boundaries'] = list(settings['r_boundaries'])
+        settings = dataclasses.asdict(self._defaults.settings)
+        settings.update({name: values[name] for name in self._settings_names})
         controller_settings = from_mapping(ControllerSettings, settings, where)
         params = controller_settings.controller_params(self._controller_kind(values))
         fault = from_mapping(
-            FaultSettings,
-            {field: values[name] for name, field in FAULT_PARAMETERS.items()},
-            where,
+            FaultSettings, {name: values[name] for name in FAULT_PARAMETERS}, where
         )
         return params, fault
 
@@ -345,13 +432,12 @@ class AbsControllerNode(Node):
         """Answer one sample with a ValveCommand (see the module docstring)."""
         kind = classify_step(step, self._last_step)
         if kind == StepKind.REPEAT:
-            self._command_publisher.publish(self._last_command)
+            self._command_publisher.publish(self._last_answer)
             return
         if kind == StepKind.RESET:
             self._controller.reset()
             self._monitor.reset()
-        if kind != StepKind.STALE:
-            self._last_step = step
+            self._failsafe_step = None
         stamp_s = stamp_seconds(header.stamp)
         if self._monitor.check_sample(stamp_s, omega_radps, valid, self._now_s()):
             self._controller.step(stamp_s, omega_radps, valid, true_slip)
@@ -359,25 +445,34 @@ class AbsControllerNode(Node):
                 self._last_speed_radps = omega_radps
         else:
             self._controller.reset()
-        command = COMMAND_APPLY if self._monitor.faulted else self._controller.command
+        if self._monitor.faulted or step == self._failsafe_step:
+            command = COMMAND_APPLY
+        else:
+            command = self._controller.command
         self._last_command = ValveCommand(header=header, step=step, command=command)
+        if kind != StepKind.STALE:
+            self._last_step = step
+            self._last_answer = self._last_command
         self._command_publisher.publish(self._last_command)
         self._report_fault_change()
 
     def _check_timeout(self) -> None:
+        """Raise the sensor timeout; publish the timeout command (module docstring)."""
         if not self._monitor.check_timeout(self._now_s()):
             return
         self._controller.reset()
-        if self._last_command is not None:
-            self._last_command = ValveCommand(
-                header=Header(
-                    stamp=self.get_clock().now().to_msg(),
-                    frame_id=self._last_command.header.frame_id,
-                ),
-                step=self._last_command.step,
-                command=COMMAND_APPLY,
-            )
-            self._command_publisher.publish(self._last_command)
+        # armed by a valid sample, which was answered: there is a last step and its answer
+        assert self._last_step is not None and self._last_answer is not None
+        self._failsafe_step = self._last_step + 1
+        self._last_command = ValveCommand(
+            header=Header(
+                stamp=self.get_clock().now().to_msg(),
+                frame_id=self._last_answer.header.frame_id,
+            ),
+            step=self._failsafe_step,
+            command=COMMAND_APPLY,
+        )
+        self._command_publisher.publish(self._last_command)
         self._report_fault_change()
 
     def _report_fault_change(self) -> None:
@@ -442,6 +537,7 @@ class AbsControllerNode(Node):
             'surface': status.surface,
             'wheel_speed_radps': f'{status.wheel_speed_radps:.4f}',
             'wheel_deceleration_mps2': f'{status.wheel_deceleration_mps2:.3f}',
+            'reference_speed_mps': f'{self._controller.reference_speed_mps:.3f}',
             'release_count': str(status.release_count),
             'rejected_sample_count': str(status.rejected_sample_count),
             'last_command': COMMAND_NAMES[status.last_command],

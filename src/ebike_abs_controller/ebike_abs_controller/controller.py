@@ -22,15 +22,19 @@ State (shape (N, CONTROLLER_STATE_COUNT), :func:`initial_controller_state`)::
     [:, K_COMMAND]                     last command
     [:, K_RELEASE_COUNT]               commands that switched to RELEASE (= RELEASE phases entered)
 
-The settings of a controller (the ``cbm`` node's ROS parameters, ``config/cbm.params.yaml``) are a
-flat :class:`ControllerSettings`; :meth:`ControllerSettings.controller_params` resolves the
-surface's gains (``config/cbm_gains.yaml``), the wheel radius (``config/bike.yaml``) and the tyre's
-peak slip (``config/tyres.yaml``) into :class:`ControllerParams`.
+The settings of a controller (the ``cbm`` node's ROS parameters) are a flat
+:class:`ControllerSettings`; :meth:`ControllerSettings.controller_params` resolves the surface's
+gains (``config/cbm_gains.yaml``), the wheel radius (``config/bike.yaml``) and the tyre's peak slip
+(``config/tyres.yaml``) into :class:`ControllerParams`. Their values have one home,
+``config/cbm.params.yaml``: :func:`load_controller_settings` reads it for the batch runner and the
+nodes declare their parameters with its values, so :class:`ControllerSettings` holds ranges and
+types only (no default values besides "unset").
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -52,13 +56,13 @@ from ebike_abs_controller.acceleration_estimator import (
 )
 from ebike_abs_controller.baselines import (
     BASELINE_PARAM_COUNT,
-    THESIS_REFERENCE_SLIP,
     BaselineParams,
     bangbang_command,
     oracle_command,
 )
 from ebike_abs_controller.cbm import (
     B_PHASE,
+    B_REFERENCE_SPEED_MPS,
     CBM_PARAM_COUNT,
     CBM_STATE_COUNT,
     PHASE_APPLY,
@@ -74,9 +78,8 @@ from ebike_abs_controller.gain_table import (
     check_fields,
     gains_for_surface,
     load_gain_table,
-    setting,
 )
-from ebike_abs_plant.config import ConfigError, config_path, from_mapping, load_yaml
+from ebike_abs_plant.config import ConfigError, bounded, config_path, from_mapping, load_yaml
 from ebike_abs_plant.jit import njit
 from ebike_abs_plant.parameters import load_bike_params
 from ebike_abs_plant.tyre import load_tyre_table, tyre_for_surface
@@ -105,6 +108,8 @@ CONTROLLER_STATE_COUNT = K_PHASE + 3
 
 # the gains of the gain table (thesis table 3.4), overridable one by one
 GAIN_NAMES = ('k1_mps2', 'k3_mps2', 'release_delay_s')
+# the controller nodes' ROS parameters file: every default of ControllerSettings and the nodes
+CONTROLLER_PARAMS_FILE = 'cbm.params.yaml'
 # keys of config/cbm.params.yaml that configure the node around the controller, not the controller
 NODE_SETTINGS = ('sensor_timeout_s', 'fault_recovery_samples', 'status_rate_hz', 'use_sim_time')
 
@@ -132,32 +137,36 @@ class ControllerParams:
         return values
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class ControllerSettings:
-    """Flat controller settings: the ``cbm`` node's parameters and ``config/cbm.params.yaml``.
+    """Flat controller settings: the controller nodes' parameters (thesis table 3.1 boundaries).
 
-    Gains left ``None`` come from the ``surface`` entry of the gain table; ``wheel_radius_m``
-    left ``None`` comes from ``config/bike.yaml``. Empty file names mean the installed defaults.
-    Ranges are those of :class:`CbmParams`, :class:`EstimatorParams`, :class:`BaselineParams`.
+    Every field without a default must be given; the values are those of
+    ``config/cbm.params.yaml`` (:func:`load_controller_settings`), where each one is explained.
+    Gains left ``None`` come from the ``surface`` entry of the gain table (table 3.4);
+    ``wheel_radius_m`` left ``None`` comes from ``config/bike.yaml``. Empty file names mean the
+    installed files. Ranges are those of :class:`CbmParams`, :class:`EstimatorParams`,
+    :class:`BaselineParams`.
     """
 
-    surface: str = 'dry'
-    gain_table_file: str = ''
-    tyre_table_file: str = ''
+    surface: str
+    gain_table_file: str
+    tyre_table_file: str
+    k2_per_s: float = bounded(0.0, 1000.0, strict_min=True)
+    k5_mps2: float = bounded(-1000.0, 1000.0)
+    p_boundary: str
+    r_boundaries: tuple[str, ...]
+    hold_time_s: float = bounded(0.0, 10.0)
+    min_active_speed_mps: float = bounded(0.0, 100.0)
+    reference_decel_mps2: float = bounded(0.0, 100.0, strict_min=True)
+    evaluation_period_s: float = bounded(0.0, 1.0)
+    estimator_window_samples: int = bounded(3, MAX_WINDOW_SAMPLES)
+    reference_slip: float = bounded(-1.0, 0.0)
+    oracle_band: float = bounded(0.0, 0.5)
     k1_mps2: float | None = None
     k3_mps2: float | None = None
     release_delay_s: float | None = None
-    k2_per_s: float = setting(2.5, 0.0, 1000.0, strict_min=True)
-    k5_mps2: float = setting(5.0, -1000.0, 1000.0)
-    p_boundary: str = 'P1'
-    r_boundaries: tuple[str, ...] = ('R2', 'R3')
-    hold_time_s: float = setting(0.0, 0.0, 10.0)
-    min_active_speed_mps: float = setting(1.0, 0.0, 100.0)
-    evaluation_period_s: float = setting(0.0, 0.0, 1.0)
     wheel_radius_m: float | None = None
-    estimator_window_samples: int = setting(5, 3, MAX_WINDOW_SAMPLES)
-    reference_slip: float = setting(THESIS_REFERENCE_SLIP, -1.0, 0.0)
-    oracle_band: float = setting(0.01, 0.0, 0.5)
 
     def __post_init__(self) -> None:
         check_fields(self, 'controller settings')
@@ -192,6 +201,7 @@ class ControllerSettings:
             k5_mps2=self.k5_mps2,
             hold_time_s=self.hold_time_s,
             min_active_speed_mps=self.min_active_speed_mps,
+            reference_decel_mps2=self.reference_decel_mps2,
             evaluation_period_s=self.evaluation_period_s,
             wheel_radius_m=radius_m,
             p_boundary=self.p_boundary,
@@ -201,25 +211,59 @@ class ControllerSettings:
         return ControllerParams(kind=kind, estimator=estimator, cbm=cbm, baseline=baseline)
 
 
-def load_controller_settings(
-    path: str | Path | None = None, **overrides: Any
-) -> ControllerSettings:
-    """Settings from a ``cbm`` ROS parameters file (default: installed ``cbm.params.yaml``).
+def controller_params_path() -> Path:
+    """Path of the installed controller parameters file, ``config/cbm.params.yaml``."""
+    return config_path(PACKAGE, CONTROLLER_PARAMS_FILE)
 
-    Reads the ``ros__parameters`` of the file's ``/**`` (or ``cbm``) section, leaves out the
-    node-only keys :data:`NODE_SETTINGS`, applies ``overrides`` and checks every value, so the
-    batch runner uses exactly the settings the graph's ``cbm`` node gets.
+
+def load_ros_parameters(path: str | Path | None = None) -> dict[str, Any]:
+    """The ``ros__parameters`` mapping of a controller parameters file, as written.
+
+    Parameters
+    ----------
+    path : str or Path, optional
+        A ROS 2 parameters file; default :func:`controller_params_path`. Its ``/**`` section
+        (or, without one, its ``cbm`` section) is read.
+
+    Raises
+    ------
+    ConfigError
+        The file is missing, not YAML, or has no such section (the message names the file).
     """
-    path = Path(path) if path is not None else config_path(PACKAGE, 'cbm.params.yaml')
+    path = Path(path) if path is not None else controller_params_path()
     data = load_yaml(path)
     section = data.get('/**', data.get('cbm'))
     if not isinstance(section, dict) or not isinstance(section.get('ros__parameters'), dict):
         raise ConfigError(f'{path}: expected "/**: ros__parameters: {{...}}" (or "cbm:")')
-    values = {
-        key: value for key, value in section['ros__parameters'].items() if key not in NODE_SETTINGS
-    }
+    return dict(section['ros__parameters'])
+
+
+def settings_from_parameters(
+    parameters: Mapping[str, Any], source: str, **overrides: Any
+) -> ControllerSettings:
+    """:class:`ControllerSettings` from a ``ros__parameters`` mapping, every value checked.
+
+    The node-only keys :data:`NODE_SETTINGS` are left out and ``overrides`` applied; a missing,
+    unknown or invalid key is a :class:`ConfigError` naming ``source``, the key and the value.
+    """
+    values = {key: value for key, value in parameters.items() if key not in NODE_SETTINGS}
     values.update(overrides)
-    return from_mapping(ControllerSettings, values, f'{path}:ros__parameters')
+    return from_mapping(ControllerSettings, values, source)
+
+
+def load_controller_settings(
+    path: str | Path | None = None, **overrides: Any
+) -> ControllerSettings:
+    """Settings from a controller parameters file (default: installed ``cbm.params.yaml``).
+
+    Reads the file's ``ros__parameters`` (:func:`load_ros_parameters`), leaves out the node-only
+    keys :data:`NODE_SETTINGS`, applies ``overrides`` and checks every value, so the batch
+    runner uses exactly the settings the graph's controller nodes get.
+    """
+    path = Path(path) if path is not None else controller_params_path()
+    return settings_from_parameters(
+        load_ros_parameters(path), f'{path}:ros__parameters', **overrides
+    )
 
 
 def initial_controller_state(n: int) -> np.ndarray:
@@ -375,6 +419,16 @@ class Controller:
     def wheel_deceleration_mps2(self) -> float:
         """``-omega_dot R``: estimated circumferential deceleration (positive when braking)."""
         return -self.omega_dot_radps2 * self._params.cbm.wheel_radius_m
+
+    @property
+    def reference_speed_mps(self) -> float:
+        """CBM reference speed ``v_ref``, the bike-speed estimate of the passive check.
+
+        See :mod:`ebike_abs_controller.cbm`; NaN for the other kinds, which have no passive check.
+        """
+        if self._params.kind != KINDS[KIND_CBM]:
+            return math.nan
+        return float(self._state[0, K_CBM + B_REFERENCE_SPEED_MPS])
 
     @property
     def estimate_lag_s(self) -> float:

@@ -13,7 +13,7 @@ their wheel-speed signal is implausible. Faults (codes = ``ebike_abs_msgs/AbsSta
   (checked by :meth:`FaultMonitor.check_timeout`, which the node calls from a timer). Armed by
   the first valid sample, so a node started before its sensor reports no fault.
 
-A fault clears after ``recovery_samples`` consecutive accepted valid samples. Samples flagged
+A fault clears after ``fault_recovery_samples`` consecutive accepted valid samples. Samples flagged
 invalid by the sensor itself (e.g. a tone wheel before its second edge) are not faults: they are
 accepted as a sign of life of the stream but carry no speed, so they neither refresh the timeout
 nor count toward recovery.
@@ -24,7 +24,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from ebike_abs_controller.gain_table import check_fields, setting
+from ebike_abs_controller.gain_table import check_fields
+from ebike_abs_plant.config import bounded
 
 FAULT_NONE = 0
 FAULT_SENSOR_TIMEOUT = 1
@@ -37,19 +38,19 @@ _TIME_EPS_S = 1e-9
 
 @dataclass(frozen=True)
 class FaultSettings:
-    """Limits of the wheel-speed supervision.
+    """Limits of the wheel-speed supervision (values: the ``cbm`` node's ``cbm.params.yaml``).
 
     Attributes
     ----------
     sensor_timeout_s : float
-        Longest tolerated time without a valid sample (default 50 ms: 50 samples at 1 kHz).
-    recovery_samples : int
-        Consecutive valid samples that clear a fault; at least the estimator window (default 5,
-        the default window), so the acceleration estimate is complete when control resumes.
+        Longest tolerated time without a valid sample (e.g. 50 ms: 50 samples at 1 kHz).
+    fault_recovery_samples : int
+        Consecutive valid samples that clear a fault; best at least the estimator window, so
+        the acceleration estimate is complete when control resumes.
     """
 
-    sensor_timeout_s: float = setting(0.05, 0.0, 60.0, strict_min=True)
-    recovery_samples: int = setting(5, 1, 100000)
+    sensor_timeout_s: float = bounded(0.0, 60.0, strict_min=True)
+    fault_recovery_samples: int = bounded(1, 100000)
 
     def __post_init__(self) -> None:
         check_fields(self, 'fault monitor')
@@ -129,7 +130,7 @@ class FaultMonitor:
             self._last_valid_receipt_s = receipt_s
             if self.faulted:
                 self._good_samples += 1
-                if self._good_samples >= self.settings.recovery_samples:
+                if self._good_samples >= self.settings.fault_recovery_samples:
                     self.fault_code = FAULT_NONE
                     self.fault_text = ''
         return True

@@ -1,4 +1,4 @@
-"""Per-surface CBM gain table (thesis table 3.4); typed fields of the controller's settings.
+"""Per-surface CBM gain table (thesis table 3.4); range checks of the controller's settings.
 
 File format of ``config/cbm_gains.yaml`` (the thesis's values: ``config/cbm_gains_thesis.yaml``)::
 
@@ -21,7 +21,6 @@ import dataclasses
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import yaml
 
@@ -30,22 +29,6 @@ from ebike_abs_plant.config import ConfigError, bounded, config_path, from_mappi
 PACKAGE = 'ebike_abs_controller'
 DEFAULT_GAIN_TABLE = 'cbm_gains.yaml'
 THESIS_GAIN_TABLE = 'cbm_gains_thesis.yaml'
-
-
-def setting(
-    default: Any,
-    minimum: float | None = None,
-    maximum: float | None = None,
-    strict_min: bool = False,
-) -> Any:
-    """A dataclass field with a default and the range metadata of ``ebike_abs_plant.config``.
-
-    Like :func:`ebike_abs_plant.config.bounded`, plus a default value.
-    """
-    return dataclasses.field(
-        default=default,
-        metadata={'minimum': minimum, 'maximum': maximum, 'strict_min': strict_min},
-    )
 
 
 def check_fields(instance: object, source: str) -> None:

@@ -14,7 +14,9 @@ the status. Parameters: ``controller`` (``bangbang`` | ``oracle``), ``slip_sourc
 (the oracle's target is that surface's force peak, from ``config/tyres.yaml``),
 ``reference_slip``, ``oracle_band``, ``tyre_table_file``, ``wheel_radius_m``,
 ``estimator_window_samples``, ``sensor_timeout_s``, ``fault_recovery_samples``,
-``status_rate_hz``.
+``status_rate_hz``; their defaults are the values of the installed ``config/cbm.params.yaml``,
+as for the ``cbm`` node (``controller`` and ``slip_source`` default to ``bangbang`` and
+``relaxed``).
 """
 
 from __future__ import annotations

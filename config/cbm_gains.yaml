@@ -1,25 +1,33 @@
-# CBM gain table in use (the cbm node's and the batch runner's default).
-# Initially the thesis values of cbm_gains_thesis.yaml (table 3.4; dry = the wet gains, N/A in the
-# thesis), to be replaced by the GA-tuned table (seed 0). Same format as cbm_gains_thesis.yaml;
-# written by ebike_abs_controller.gain_table.save_gain_table.
+# CBM gain table in use: the default of the cbm node, simulate and braking_test (gain_table_file '').
+# GA-tuned in this model (25 -> 8 km/h, 70 bar step, class A road, seed 0), written by:
+#   tune --surfaces dry,wet,snow,ice --seed 0 --population 50 --generations 30 --output runs/tune-0
+# The thesis's own table 3.4 is kept beside it in cbm_gains_thesis.yaml for comparison.
 surfaces:
   dry:
-    k1_mps2: 16.38
-    k3_mps2: 16.38
-    release_delay_s: 0.001
-    source: wet gains of thesis table 3.4 (N/A for dry in the thesis)
+    k1_mps2: 64.059
+    k3_mps2: 64.059
+    release_delay_s: 0.0547
+    source: GA (ebike_abs_tuner tune)
+    seed: 0
+    fitness: 3.9389
   wet:
-    k1_mps2: 16.38
-    k3_mps2: 16.38
-    release_delay_s: 0.001
-    source: thesis table 3.4
+    k1_mps2: 17.599
+    k3_mps2: 17.599
+    release_delay_s: 0.1179
+    source: GA (ebike_abs_tuner tune)
+    seed: 0
+    fitness: 4.1505
   snow:
-    k1_mps2: 30.43
-    k3_mps2: 30.43
-    release_delay_s: 0.027
-    source: thesis table 3.4
+    k1_mps2: 50.49
+    k3_mps2: 50.49
+    release_delay_s: 0.0856
+    source: GA (ebike_abs_tuner tune)
+    seed: 0
+    fitness: 15.5452
   ice:
-    k1_mps2: 51.59
-    k3_mps2: 51.59
-    release_delay_s: 0.056
-    source: thesis table 3.4
+    k1_mps2: 39.858
+    k3_mps2: 39.858
+    release_delay_s: 0.0741
+    source: GA (ebike_abs_tuner tune)
+    seed: 0
+    fitness: 57.7941

@@ -57,7 +57,7 @@ def test_summary_holds_the_kpis_of_every_run(wet_run):
     for run in summary['runs'].values():
         kpis = run['kpis']
         assert kpis['stopped'] and 3.0 < kpis['braking_distance_m'] < 10.0
-        assert kpis['window_s'] == 0.85 and kpis['window_complete']
+        assert kpis['window_s'] == 0.85 and kpis['window_distance_m'] > 0.0
         # the bag's distance is the one the live observer saw
         assert kpis['braking_distance_m'] == pytest.approx(run['graph']['braking_distance_m'])
     assert summary['runs']['wet-off']['kpis']['release_cycles'] == 0

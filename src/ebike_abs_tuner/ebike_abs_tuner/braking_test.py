@@ -43,6 +43,8 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import NoReturn
 
+import numpy as np
+
 from ebike_abs_controller.gain_table import SurfaceGains, gains_for_surface, load_gain_table
 from ebike_abs_plant.config import ConfigError, config_path, load_yaml
 from ebike_abs_plant.parameters import load_bike_params
@@ -317,11 +319,22 @@ def analyse(
     traces: dict[str, RunTrace] = {}
     errors = {name: outcome for name, outcome in outcomes.items() if isinstance(outcome, str)}
     for run in matrix.runs:
-        if isinstance(outcomes.get(run.name), EpisodeResult):
-            try:
-                traces[run.name] = read_run_trace(run.directory / 'bag', label=run.label)
-            except BagError as error:
-                errors[run.name] = str(error)
+        outcome = outcomes.get(run.name)
+        if not isinstance(outcome, EpisodeResult):
+            continue
+        try:
+            trace = read_run_trace(run.directory / 'bag', label=run.label)
+        except BagError as error:
+            errors[run.name] = str(error)
+            continue
+        lost = np.setdiff1d(outcome.trace['step'], trace.step)
+        if lost.size:
+            errors[run.name] = (
+                f'the bag lacks {lost.size} plant state(s) the episode had (first: step '
+                f'{lost[0]}): the recorder lost them'
+            )
+            continue
+        traces[run.name] = trace
     ok_runs = [run for run in matrix.runs if run.name in traces]
     oracle_adhesion: dict[str, float | None] = {}
     kpis: dict[str, dict[str, object]] = {}

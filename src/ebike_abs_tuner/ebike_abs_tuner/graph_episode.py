@@ -43,6 +43,7 @@ from pathlib import Path
 import numpy as np
 import rclpy
 from ament_index_python.packages import PackageNotFoundError, get_package_prefix
+from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.context import Context
 from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
@@ -103,6 +104,8 @@ SPIN_STEP_S = 0.05
 FEEDBACK_PERIOD_S = 0.1  # at most this often (wall clock), plus the final state
 STATE_QUEUE_DEPTH = 1000  # best-effort plant/state: room for a slow observer
 COMMAND_QUEUE_DEPTH = 1000
+DIAGNOSTICS_QUEUE_DEPTH = 10
+RECORDER_PUBLISHERS_SUFFIX = ' publishers'  # key of the recorder's status: '<topic> publishers'
 _episode_counter = itertools.count(1)
 
 FeedbackCallback = Callable[[float, float], None]  # (sim_time_s, speed_mps)
@@ -565,14 +568,20 @@ class _Observer:
         self.finished_wall_s = math.nan
         self._last_step = -1
         self._last_feedback_s = -math.inf
+        self._recorder_publishers: dict[str, int] = {}
+        self._subscriptions = [
+            self.node.create_subscription(
+                PlantState,
+                STATE_TOPIC,
+                self._on_state,
+                QoSProfile(depth=STATE_QUEUE_DEPTH, reliability=ReliabilityPolicy.BEST_EFFORT),
+            ),
+            self.node.create_subscription(
+                ValveCommand, COMMAND_TOPIC, self._on_command, COMMAND_QUEUE_DEPTH
+            ),
+        ]
         self.node.create_subscription(
-            PlantState,
-            STATE_TOPIC,
-            self._on_state,
-            QoSProfile(depth=STATE_QUEUE_DEPTH, reliability=ReliabilityPolicy.BEST_EFFORT),
-        )
-        self.node.create_subscription(
-            ValveCommand, COMMAND_TOPIC, self._on_command, COMMAND_QUEUE_DEPTH
+            DiagnosticArray, DIAGNOSTICS_TOPIC, self._on_diagnostics, DIAGNOSTICS_QUEUE_DEPTH
         )
         self.start_client = self.node.create_client(Trigger, 'plant/start')
 
@@ -611,6 +620,19 @@ class _Observer:
                     for info in infos
                 ):
                     missing.append(f'{launch.node_name} {kind} of {name}')
+        # A subscription can be in the graph while its own side has not matched the publisher
+        # yet (discovery is two-sided): best-effort samples sent before then are lost to it. The
+        # loop's nodes get state k again until they answer; the observer and the recorder do not.
+        for subscription in self._subscriptions:
+            if subscription.get_publisher_count() < 1:
+                missing.append(f'observer match of {subscription.topic_name}')
+        for launch in launches:
+            if launch.package == TUNER_PACKAGE and launch.executable == 'recorder':
+                missing += [
+                    f'recorder match of {name}'
+                    for name in map(self.topic_name, launch.subscribes)
+                    if self._recorder_publishers.get(name, 0) < 1
+                ]
         if not self.start_client.service_is_ready():
             missing.append(f'service {self.namespace}/plant/start')
         return missing
@@ -657,6 +679,16 @@ class _Observer:
 
     def _on_command(self, message: ValveCommand) -> None:
         self.commands[message.step] = message.command
+
+    def _on_diagnostics(self, message: DiagnosticArray) -> None:
+        """Keep the recorder's matched publishers per topic (its status, every second)."""
+        for status in message.status:
+            if status.name == f'{self.namespace}/recorder':
+                self._recorder_publishers = {
+                    item.key.removesuffix(RECORDER_PUBLISHERS_SUFFIX): int(item.value)
+                    for item in status.values
+                    if item.key.endswith(RECORDER_PUBLISHERS_SUFFIX)
+                }
 
     def trace(self) -> dict[str, np.ndarray]:
         """The collected trace, one row per step received, with the valve command per step."""
@@ -734,9 +766,10 @@ def run_graph_episode(
     recorder = processes[4:]
     if recorder and recorder[0].poll() != 0:
         raise GraphEpisodeError(recorder[0].died_message('while closing its bag'))
-    if trace['step'].size < 2:
+    if trace['step'].size < 2 or trace['step'][0] != 0:
         raise GraphEpisodeError(
-            f'the observer received {trace["step"].size} plant state(s): too few for KPIs'
+            f'the observer received {trace["step"].size} plant state(s) from step '
+            f'{trace["step"][:1]}: the KPIs need the episode from step 0'
         )
     kpis = compute_kpis(
         trace['time_s'],

@@ -15,7 +15,8 @@ Outputs under ``<runs-dir>/<name>/`` (``<name>`` defaults to the UTC time):
 * ``<surface>-abs/``, ``<surface>-off/``, ``<surface>-oracle/``: ``bag/`` (rosbag2) and
   ``logs/`` (each process's output);
 * ``summary.json``: settings, gains, the KPIs of every run (read back from its bag,
-  :mod:`ebike_abs_tuner.kpis`) and its wall time;
+  :mod:`ebike_abs_tuner.kpis`), its wall time and real-time factor, and a note for a bag that
+  lacks some plant states (a bag without the first or last state fails its run);
 * one PNG per run (thesis figures 3.4-3.11) and one comparison per surface
   (:mod:`ebike_abs_tuner.plots`);
 * ``report.md``: braking distance within 0.85 s and to 8 km/h, ABS on vs off, next to thesis
@@ -318,6 +319,7 @@ def analyse(
     wheel_radius_m = load_bike_params().vehicle.wheel_radius_m
     traces: dict[str, RunTrace] = {}
     errors = {name: outcome for name, outcome in outcomes.items() if isinstance(outcome, str)}
+    lost: dict[str, int] = {}
     for run in matrix.runs:
         outcome = outcomes.get(run.name)
         if not isinstance(outcome, EpisodeResult):
@@ -327,14 +329,23 @@ def analyse(
         except BagError as error:
             errors[run.name] = str(error)
             continue
-        lost = np.setdiff1d(outcome.trace['step'], trace.step)
-        if lost.size:
+        steps = outcome.trace['step']
+        if trace.step[0] != steps[0] or trace.step[-1] != steps[-1]:
+            # distances count from the first state and end at the last: they would be wrong
             errors[run.name] = (
-                f'the bag lacks {lost.size} plant state(s) the episode had (first: step '
-                f'{lost[0]}): the recorder lost them'
+                f"the bag holds steps {trace.step[0]}-{trace.step[-1]} of the episode's "
+                f'{steps[0]}-{steps[-1]}: the recorder lost its first or last states'
             )
             continue
+        lost[run.name] = int(np.setdiff1d(steps, trace.step).size)
         traces[run.name] = trace
+    warnings = {
+        name: f'the bag lacks {count} of the {outcomes[name].trace["step"].size} plant states '
+        '(the recorder fell behind the best-effort stream); positions are exact at the states it '
+        'has, so distances interpolate over the gaps'
+        for name, count in lost.items()
+        if count
+    }
     ok_runs = [run for run in matrix.runs if run.name in traces]
     oracle_adhesion: dict[str, float | None] = {}
     kpis: dict[str, dict[str, object]] = {}
@@ -380,10 +391,13 @@ def analyse(
             for run in matrix.runs
         },
         'errors': errors,
+        'warnings': warnings,
         'thesis_table_3_3_m': matrix.thesis_m,
     }
+    for name, count in lost.items():
+        summary['runs'][name]['bag_missing_states'] = count
     (output / 'summary.json').write_text(json.dumps(summary, indent=2) + '\n')
-    _write_report(output / 'report.md', matrix, ok_runs, by_label, tables, plots, errors)
+    _write_report(output / 'report.md', matrix, ok_runs, by_label, tables, plots, errors, warnings)
     return summary, tables
 
 
@@ -488,6 +502,7 @@ def _write_report(
     tables: str,
     plots: dict[str, str],
     errors: dict[str, str],
+    warnings: dict[str, str],
 ) -> None:
     scenario = matrix.runs[0].scenario
     lines = [
@@ -527,6 +542,9 @@ def _write_report(
         lines += [f'## {surface}', '', kpi_table(labels), '']
     if errors:
         lines += ['## Failed runs', '', *(f'- `{name}`: {error}' for name, error in errors.items())]
+        lines.append('')
+    if warnings:
+        lines += ['## Notes', '', *(f'- `{name}`: {text}' for name, text in warnings.items())]
         lines.append('')
     lines += ['## Plots', '']
     for caption, file_name in plots.items():
@@ -573,6 +591,8 @@ def main(argv: list[str] | None = None) -> int:
         f'{PROG}: {len(matrix.runs)} runs in {wall_s:.1f} s wall; summary.json, report.md and '
         f'plots in {output}'
     )
+    for name, text in summary['warnings'].items():
+        print(f'{PROG}: note: {name}: {text}')
     if summary['errors']:
         print(f'{PROG}: {len(summary["errors"])} run(s) failed: see {output / "report.md"}')
         return EXIT_RUN_FAILED

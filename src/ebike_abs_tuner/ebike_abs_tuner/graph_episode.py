@@ -3,22 +3,27 @@
 :func:`run_graph_episode` starts the installed executables the way ``ros2 run`` finds them
 (``<ament prefix of PKG>/lib/PKG/EXE``), each as its own process:
 
-* ``ebike_abs_plant plant`` (``autostart: false``, ``exit_on_finish: true``, the scenario as
-  parameters), ``wheel_speed_sensor`` and ``valve_actuator``;
+* ``ebike_abs_plant plant`` (``autostart: false``, the scenario as parameters),
+  ``wheel_speed_sensor`` and ``valve_actuator``;
 * the controller: ``ebike_abs_controller cbm`` for ``cbm`` (gains from the surface's entry of the
   gain table unless given) and for ``none`` (ABS off, see :data:`CONTROLLER_NODES`), or
   ``reference_controller`` for ``bangbang`` and ``oracle``;
-* optionally ``ebike_abs_tuner recorder``, writing the episode's rosbag2.
+* optionally ``ebike_abs_tuner recorder``, writing the episode's rosbag2 (:data:`RECORDED_TOPICS`).
 
-Every process gets ``--ros-args -p use_sim_time:=true -r __ns:=/<ns> -r /clock:=/<ns>/clock``
-with a namespace unique to the episode, so several episodes share one ROS domain without hearing
-each other. An observer node in this process (a private rclpy context) waits until every
-publisher and subscription of the loop (and of the recorder) is in the ROS graph and the plant's
-``~/start`` service is there, starts the episode, follows ``plant/state`` and
+Every process gets ``--ros-args -p use_sim_time:=true -r __ns:=/<ns> -r /clock:=/<ns>/clock
+-r /diagnostics:=/<ns>/diagnostics`` with a namespace unique to the episode, so several episodes
+share one ROS domain without hearing each other. An observer node in this process (a private
+rclpy context) waits until every publisher and subscription of the loop (and of the recorder) is
+in the ROS graph, its own and the recorder's subscriptions have matched their publishers and the
+plant's ``~/start`` service is there; it then starts the episode, follows ``plant/state`` and
 ``abs/valve_command`` to collect the trace, and reports progress through a callback. When the
-plant reports ``finished`` (and exits), the processes are stopped (SIGINT, then SIGTERM and
-SIGKILL after timeouts; always, also on errors) and the KPIs are computed with
-:func:`ebike_abs_tuner.kpis.compute_kpis`.
+plant reports ``finished`` (and, when recording, the recorder's status shows it has written every
+state), the processes are stopped (SIGINT, then SIGTERM and SIGKILL after timeouts; always, also
+on errors) and the KPIs are computed with :func:`ebike_abs_tuner.kpis.compute_kpis`.
+
+``plant/state`` is best effort (DESIGN.md): a subscriber that falls far behind (CPU starvation)
+loses states. The loop's nodes cannot (the plant sends state k again until it is answered); the
+observer counts what it missed (:attr:`EpisodeResult.missing_states`), the bag may lack some.
 
 Failures raise :class:`GraphEpisodeError` with a message that says what happened: a process that
 exits early (with the last lines of its output), a lock-step timeout of the plant, a graph that does
@@ -68,17 +73,11 @@ VALVE_TOPIC = 'abs/valve_state'
 STATUS_TOPIC = 'abs/status'
 CLOCK_TOPIC = 'clock'  # /clock, remapped into the episode's namespace
 DIAGNOSTICS_TOPIC = 'diagnostics'  # /diagnostics, remapped likewise
-#: what the recorder writes: every topic of the graph with a publisher (brake/lever_pressure has
-#: none here: the lever input is the scenario's)
-RECORDED_TOPICS = (
-    CLOCK_TOPIC,
-    STATE_TOPIC,
-    SPEED_TOPIC,
-    COMMAND_TOPIC,
-    VALVE_TOPIC,
-    STATUS_TOPIC,
-    DIAGNOSTICS_TOPIC,
-)
+#: what the recorder writes: the loop and the controller's status. Not /clock (the states carry
+#: the same stamps; ``ros2 bag play --clock`` makes one), /diagnostics (the status again, as text)
+#: or brake/lever_pressure (no publisher: the lever input is the scenario's); fewer messages per
+#: period keep the recorder from falling behind on a loaded machine.
+RECORDED_TOPICS = (STATE_TOPIC, SPEED_TOPIC, COMMAND_TOPIC, VALVE_TOPIC, STATUS_TOPIC)
 
 TRACE_FIELDS = (
     'step',
@@ -96,16 +95,17 @@ TRACE_FIELDS = (
 OUTPUT_TAIL_LINES = 15
 SIGINT_TIMEOUT_S = 3.0  # per group of processes, then SIGTERM
 SIGTERM_TIMEOUT_S = 2.0  # then SIGKILL
-PLANT_EXIT_TIMEOUT_S = 3.0  # the plant exits by itself after its finished repeats
+RECORDER_DRAIN_TIMEOUT_S = 10.0  # after the finished state: for the recorder to write the rest
 RECORDER_CLOSE_TIMEOUT_S = 15.0  # the recorder closes its bag on SIGINT
 POLL_PERIOD_S = 0.1  # wall-clock period of process checks while spinning
-FINAL_STATE_GRACE_S = 0.5  # after the plant exited: time for its last states to be processed
 SPIN_STEP_S = 0.05
 FEEDBACK_PERIOD_S = 0.1  # at most this often (wall clock), plus the final state
 STATE_QUEUE_DEPTH = 1000  # best-effort plant/state: room for a slow observer
 COMMAND_QUEUE_DEPTH = 1000
 DIAGNOSTICS_QUEUE_DEPTH = 10
-RECORDER_PUBLISHERS_SUFFIX = ' publishers'  # key of the recorder's status: '<topic> publishers'
+# keys of the recorder's status per topic: '<topic> publishers' (matched), '<topic> messages'
+RECORDER_PUBLISHERS_SUFFIX = ' publishers'
+RECORDER_MESSAGES_SUFFIX = ' messages'
 _episode_counter = itertools.count(1)
 
 FeedbackCallback = Callable[[float, float], None]  # (sim_time_s, speed_mps)
@@ -396,7 +396,7 @@ def episode_launches(
             'lockstep_timeout_s': float(request.lockstep_timeout_s),
             'autostart': False,
             'wait_for_subscribers': expected_state_subscribers,
-            'exit_on_finish': True,
+            'exit_on_finish': False,  # stopped here once its last states are received
         },
         config_path(PLANT_PACKAGE, 'plant.params.yaml'),
         subscribes=(VALVE_TOPIC,),
@@ -569,6 +569,7 @@ class _Observer:
         self._last_step = -1
         self._last_feedback_s = -math.inf
         self._recorder_publishers: dict[str, int] = {}
+        self.recorder_states: list[int] = []  # plant/state messages written, per status received
         self._subscriptions = [
             self.node.create_subscription(
                 PlantState,
@@ -681,14 +682,19 @@ class _Observer:
         self.commands[message.step] = message.command
 
     def _on_diagnostics(self, message: DiagnosticArray) -> None:
-        """Keep the recorder's matched publishers per topic (its status, every second)."""
+        """Keep the recorder's matched publishers and written states (its status, every second)."""
         for status in message.status:
-            if status.name == f'{self.namespace}/recorder':
-                self._recorder_publishers = {
-                    item.key.removesuffix(RECORDER_PUBLISHERS_SUFFIX): int(item.value)
-                    for item in status.values
-                    if item.key.endswith(RECORDER_PUBLISHERS_SUFFIX)
-                }
+            if status.name != f'{self.namespace}/recorder':
+                continue
+            values = {item.key: item.value for item in status.values}
+            self._recorder_publishers = {
+                key.removesuffix(RECORDER_PUBLISHERS_SUFFIX): int(value)
+                for key, value in values.items()
+                if key.endswith(RECORDER_PUBLISHERS_SUFFIX)
+            }
+            written = values.get(self.topic_name(STATE_TOPIC) + RECORDER_MESSAGES_SUFFIX)
+            if written is not None:
+                self.recorder_states.append(int(written))
 
     def trace(self) -> dict[str, np.ndarray]:
         """The collected trace, one row per step received, with the valve command per step."""
@@ -748,8 +754,8 @@ def run_graph_episode(
         runner.connect()
         start_wall_s = runner.start()
         runner.follow()
-        plant = processes[0]
-        _stop_processes([plant], PLANT_EXIT_TIMEOUT_S)
+        if request.bag_path is not None:
+            runner.drain_recorder()
         trace = observer.trace()
         failed = False
     except EpisodeCancelledError:
@@ -818,19 +824,9 @@ class _EpisodeLoop:
         if self.should_stop is not None and self.should_stop():
             raise EpisodeCancelledError(f'episode cancelled while {phase}')
         plant = self.processes[0]
-        if plant.poll() == 0 and not self.observer.finished:
-            self.observer.spin(FINAL_STATE_GRACE_S)  # its last states may still be queued here
-        if plant.poll() is not None and not self.observer.finished:
-            if plant.poll() == 0:
-                raise GraphEpisodeError(
-                    f'the plant finished, but none of its finished states reached the observer '
-                    f'({self.observer.state_count} states received); its output '
-                    f'({plant.log_path}):\n{plant.output_tail()}'
-                )
-            if 'lock-step timeout' in plant.output_tail():
-                raise GraphEpisodeError(plant.died_message(f'on a lock-step timeout while {phase}'))
-            raise GraphEpisodeError(plant.died_message(f'while {phase}'))
-        for process in self.processes[1:]:
+        if plant.poll() is not None and 'lock-step timeout' in plant.output_tail():
+            raise GraphEpisodeError(plant.died_message(f'on a lock-step timeout while {phase}'))
+        for process in self.processes:
             if process.poll() is not None:
                 raise GraphEpisodeError(process.died_message(f'while {phase}'))
         if time.monotonic() > self.deadline_s:
@@ -871,3 +867,19 @@ class _EpisodeLoop:
         while not self.observer.finished:
             self._check('running the episode')
             self.observer.spin(POLL_PERIOD_S)
+
+    def drain_recorder(self) -> None:
+        """Wait (bounded) until the recorder has written every plant state it will get.
+
+        Done when a status after the finished state shows the same number of states written as
+        the one before it, at least as many as the observer received (retransmits are written
+        too). A bag that still lacks states is the caller's to judge.
+        """
+        states = self.observer.recorder_states
+        limit_s = min(self.deadline_s, time.monotonic() + RECORDER_DRAIN_TIMEOUT_S)
+        seen = len(states)
+        while time.monotonic() < limit_s:
+            self._check('waiting for the recorder')
+            self.observer.spin(POLL_PERIOD_S)
+            if len(states) > max(seen, 1) and states[-1] == states[-2] >= self.observer.state_count:
+                return

@@ -21,9 +21,10 @@ plant reports ``finished`` (and, when recording, the recorder's status shows it 
 state), the processes are stopped (SIGINT, then SIGTERM and SIGKILL after timeouts; always, also
 on errors) and the KPIs are computed with :func:`ebike_abs_tuner.kpis.compute_kpis`.
 
-``plant/state`` is best effort (DESIGN.md): a subscriber that falls far behind (CPU starvation)
-loses states. The loop's nodes cannot (the plant sends state k again until it is answered); the
-observer counts what it missed (:attr:`EpisodeResult.missing_states`), the bag may lack some.
+The observer subscribes ``plant/state`` with the reliability the plant offers. Best effort
+(DESIGN.md's sensor-data QoS), a subscriber that falls far behind (CPU starvation) loses states:
+the loop's nodes cannot (the plant sends state k again until it is answered), the observer counts
+what it missed (:attr:`EpisodeResult.missing_states`) and a bag may lack some.
 
 Failures raise :class:`GraphEpisodeError` with a message that says what happened: a process that
 exits early (with the last lines of its output), a lock-step timeout of the plant, a graph that does
@@ -52,7 +53,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.context import Context
 from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
-from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.qos import QoSProfile
 from std_srvs.srv import Trigger
 
 from ebike_abs_msgs.msg import PlantState, ValveCommand
@@ -63,6 +64,7 @@ from ebike_abs_tuner.kpis import APPLY, DEFAULT_WINDOW_S, compute_kpis
 PLANT_PACKAGE = 'ebike_abs_plant'
 CONTROLLER_PACKAGE = 'ebike_abs_controller'
 TUNER_PACKAGE = 'ebike_abs_tuner'
+PLANT_NODE = 'plant'
 CONTROLLERS = ('none', 'cbm', 'bangbang', 'oracle')  # none: ABS off
 GAIN_NAMES = ('k1_mps2', 'k2_per_s', 'k3_mps2', 'k5_mps2', 'release_delay_s')
 
@@ -100,7 +102,7 @@ RECORDER_CLOSE_TIMEOUT_S = 15.0  # the recorder closes its bag on SIGINT
 POLL_PERIOD_S = 0.1  # wall-clock period of process checks while spinning
 SPIN_STEP_S = 0.05
 FEEDBACK_PERIOD_S = 0.1  # at most this often (wall clock), plus the final state
-STATE_QUEUE_DEPTH = 1000  # best-effort plant/state: room for a slow observer
+STATE_QUEUE_DEPTH = 1000  # plant/state: room for an observer that falls behind
 COMMAND_QUEUE_DEPTH = 1000
 DIAGNOSTICS_QUEUE_DEPTH = 10
 # keys of the recorder's status per topic: '<topic> publishers' (matched), '<topic> messages'
@@ -382,7 +384,7 @@ def episode_launches(
     plant = NodeLaunch(
         PLANT_PACKAGE,
         'plant',
-        'plant',
+        PLANT_NODE,
         {
             'surface': scenario.surface,
             'road_class': scenario.road_class,
@@ -570,17 +572,13 @@ class _Observer:
         self._last_feedback_s = -math.inf
         self._recorder_publishers: dict[str, int] = {}
         self.recorder_states: list[int] = []  # plant/state messages written, per status received
+        # plant/state is subscribed once the plant's publisher shows its QoS (see missing_endpoints)
         self._subscriptions = [
-            self.node.create_subscription(
-                PlantState,
-                STATE_TOPIC,
-                self._on_state,
-                QoSProfile(depth=STATE_QUEUE_DEPTH, reliability=ReliabilityPolicy.BEST_EFFORT),
-            ),
             self.node.create_subscription(
                 ValveCommand, COMMAND_TOPIC, self._on_command, COMMAND_QUEUE_DEPTH
             ),
         ]
+        self._state_subscribed = False
         self.node.create_subscription(
             DiagnosticArray, DIAGNOSTICS_TOPIC, self._on_diagnostics, DIAGNOSTICS_QUEUE_DEPTH
         )
@@ -621,6 +619,8 @@ class _Observer:
                     for info in infos
                 ):
                     missing.append(f'{launch.node_name} {kind} of {name}')
+        if not self._state_subscribed:
+            self._subscribe_states()
         # A subscription can be in the graph while its own side has not matched the publisher
         # yet (discovery is two-sided): best-effort samples sent before then are lost to it. The
         # loop's nodes get state k again until they answer; the observer and the recorder do not.
@@ -637,6 +637,29 @@ class _Observer:
         if not self.start_client.service_is_ready():
             missing.append(f'service {self.namespace}/plant/start')
         return missing
+
+    def _subscribe_states(self) -> None:
+        """Subscribe plant/state with the reliability the plant offers, once it is known.
+
+        Reliable when the plant offers it (every state, unless the observer falls more than the
+        queue behind), else best effort (DESIGN.md's sensor-data stream).
+        """
+        offers = [
+            info.qos_profile.reliability
+            for info in self.node.get_publishers_info_by_topic(self.topic_name(STATE_TOPIC))
+            if (info.node_name, info.node_namespace) == (PLANT_NODE, self.namespace)
+        ]
+        if not offers:
+            return
+        self._subscriptions.append(
+            self.node.create_subscription(
+                PlantState,
+                STATE_TOPIC,
+                self._on_state,
+                QoSProfile(depth=STATE_QUEUE_DEPTH, reliability=offers[0]),
+            )
+        )
+        self._state_subscribed = True
 
     def topic_name(self, topic: str) -> str:
         """Absolute name of ``topic`` in the episode's namespace."""

@@ -518,8 +518,9 @@ def _write_report(
         '',
         tables or '(no run succeeded)',
         '',
-        "The oracle holds the slip at the tyre's force peak (it reads the true slip, which a bike "
-        'cannot): the limit of this hardware.',
+        "The oracle aims the slip at the tyre's force peak, reading the true slip (which a bike "
+        'cannot), through the same valves: a reference, not a bound (the valve timing limits it '
+        'too, and its band can let the wheel lock).',
         '',
     ]
     if any(not kpis['window_complete'] for kpis in by_label.values()):

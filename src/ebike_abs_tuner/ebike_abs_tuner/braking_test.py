@@ -70,7 +70,6 @@ MAX_JOBS = 16
 EXIT_RUN_FAILED = 1
 EXIT_BAD_INPUT = 2
 EXIT_INTERRUPTED = 130
-MODES = ('abs', 'off', 'oracle')  # directory suffixes
 MODE_TITLES = {'abs': 'ABS on (CBM)', 'off': 'ABS off', 'oracle': 'oracle reference'}
 # labels of the analysis: report.parse_run_label reads surface and ABS mode from them
 MODE_LABELS = {'abs': 'abs_on', 'off': 'abs_off', 'oracle': 'oracle'}
@@ -153,11 +152,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 @dataclass(frozen=True)
-class TestRun:
+class MatrixRun:
     """One run of the matrix."""
 
     surface: str
-    mode: str  # one of MODES
+    mode: str  # 'abs', 'off' or 'oracle' (the directory suffix)
     scenario: Scenario
     gains: SurfaceGains | None  # ABS on only
     directory: Path
@@ -200,7 +199,7 @@ class TestRun:
 class Matrix:
     """The runs of one braking test and their common settings."""
 
-    runs: tuple[TestRun, ...]
+    runs: tuple[MatrixRun, ...]
     window_s: float
     thesis_m: dict[str, dict[str, float]]
     gains: dict[str, SurfaceGains]
@@ -242,7 +241,7 @@ def load_matrix(args: argparse.Namespace, output: Path) -> Matrix:
     table = load_gain_table()
     gains = {surface: gains_for_surface(surface, table) for surface in surfaces if 'abs' in modes}
     runs = tuple(
-        TestRun(
+        MatrixRun(
             surface=surface,
             mode=mode,
             scenario=defaults.with_changes(surface=surface),
@@ -259,7 +258,7 @@ def load_matrix(args: argparse.Namespace, output: Path) -> Matrix:
     return Matrix(runs=runs, window_s=float(window_s), thesis_m=thesis_m, gains=gains)
 
 
-def _progress(index: int, total: int, run: TestRun, line: str) -> None:
+def _progress(index: int, total: int, run: MatrixRun, line: str) -> None:
     print(f'[{index:>2}/{total}] {run.name:<12} {MODE_TITLES[run.mode]:<17} {line}', flush=True)
 
 
@@ -269,7 +268,7 @@ def run_matrix(matrix: Matrix, jobs: int, stop: threading.Event) -> dict[str, Ep
     outcomes: dict[str, EpisodeResult | str] = {}
     total = len(ordered)
     with ThreadPoolExecutor(max_workers=jobs, thread_name_prefix='episode') as pool:
-        futures: dict[Future, TestRun] = {
+        futures: dict[Future, MatrixRun] = {
             pool.submit(
                 run_graph_episode, run.request(matrix.window_s), should_stop=stop.is_set
             ): run
@@ -414,7 +413,7 @@ def _scenario_dict(scenario: Scenario) -> dict[str, object]:
 
 
 def _run_summary(
-    run: TestRun,
+    run: MatrixRun,
     outcome: EpisodeResult | str | None,
     kpis: dict[str, object] | None,
     output: Path,
@@ -445,7 +444,7 @@ def _run_summary(
 
 def _tables(
     matrix: Matrix,
-    runs: list[TestRun],
+    runs: list[MatrixRun],
     kpis: dict[str, dict[str, object]],
     by_label: dict[str, dict[str, object]],
 ) -> str:
@@ -497,7 +496,7 @@ def _metres(value: object) -> str:
 def _write_report(
     path: Path,
     matrix: Matrix,
-    runs: list[TestRun],
+    runs: list[MatrixRun],
     by_label: dict[str, dict[str, object]],
     tables: str,
     plots: dict[str, str],

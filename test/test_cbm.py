@@ -500,15 +500,21 @@ def test_bad_gain_table_entries_are_refused(tmp_path, entry, message):
 
 
 def test_settings_file_and_gain_overrides():
+    table = load_gain_table()  # the installed config/cbm_gains.yaml
     settings = load_controller_settings()
     params = settings.controller_params('cbm')
-    assert params.cbm.k1_mps2 == 16.38 and params.cbm.release_delay_s == 0.001
+    assert params.cbm.k1_mps2 == table['dry'].k1_mps2  # cbm.params.yaml: surface dry
+    assert params.cbm.release_delay_s == table['dry'].release_delay_s
     assert params.cbm.wheel_radius_m == RADIUS_M  # config/bike.yaml
     assert params.cbm.r_boundaries == ('R2', 'R3')
     assert params.cbm.reference_decel_mps2 == REFERENCE_DECEL_MPS2
     assert params.baseline.reference_slip == -0.1  # thesis section 2.5
     snow = load_controller_settings(surface='snow', k3_mps2=20.0).controller_params('cbm')
-    assert (snow.cbm.k1_mps2, snow.cbm.k3_mps2, snow.cbm.release_delay_s) == (30.43, 20.0, 0.027)
+    assert (snow.cbm.k1_mps2, snow.cbm.k3_mps2, snow.cbm.release_delay_s) == (
+        table['snow'].k1_mps2,
+        20.0,
+        table['snow'].release_delay_s,
+    )
     # all three gains given: the table is not read at all
     explicit = load_controller_settings(
         gain_table_file='/nonexistent/gains.yaml', k1_mps2=1.0, k3_mps2=2.0, release_delay_s=0.1

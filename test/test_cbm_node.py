@@ -36,6 +36,7 @@ from ebike_abs_controller.fault_monitor import (
     FAULT_OUT_OF_ORDER,
     FAULT_SENSOR_TIMEOUT,
 )
+from ebike_abs_controller.gain_table import load_gain_table
 from ebike_abs_controller.reference_controller_node import ReferenceControllerNode
 from ebike_abs_msgs.msg import AbsStatus, PlantState, ValveCommand, ValveState, WheelSpeed
 from ebike_abs_plant.config import CONFIG_DIR_ENV, ConfigError
@@ -147,8 +148,9 @@ def decelerating_trace(count, decel_mps2=25.0, speed_mps=6.9):
 
 
 def test_every_sample_is_answered_like_the_core_controller(cbm_peer):
-    peer = cbm_peer(surface='snow')  # k1 = k3 = 30.43 m/s^2, R2 delay 27 ms
-    omega = decelerating_trace(80, decel_mps2=35.0)
+    peer = cbm_peer(surface='snow')  # gains: the snow entry of the installed gain table
+    decel_mps2 = load_gain_table()['snow'].k1_mps2 + 5.0  # beyond P1's threshold
+    omega = decelerating_trace(120, decel_mps2=decel_mps2)  # past one R2 delay
     core = Controller(load_controller_settings(surface='snow').controller_params('cbm'))
     expected = [core.step(k * PERIOD_S, w) for k, w in enumerate(omega)]
     got = [peer.send(k, k * PERIOD_S, w).command for k, w in enumerate(omega)]
@@ -159,7 +161,7 @@ def test_every_sample_is_answered_like_the_core_controller(cbm_peer):
     assert status.release_count == core.release_count > 1
     assert status.surface == 'snow' and status.fault_code == AbsStatus.FAULT_NONE
     assert status.phase == core.phase and status.last_command == expected[-1]
-    assert status.wheel_deceleration_mps2 == pytest.approx(35.0, rel=1e-6)
+    assert status.wheel_deceleration_mps2 == pytest.approx(decel_mps2, rel=1e-6)
     assert status.rejected_sample_count == 0
     diagnostic = peer.wait_diagnostic(DiagnosticStatus.OK)
     values = {kv.key: kv.value for kv in diagnostic.values}
@@ -377,11 +379,12 @@ def test_run_time_parameter_changes_are_validated(cbm_peer):
         (result,) = node.set_parameters([Parameter(name, value=value)])
         assert not result.successful, name
         assert reason in result.reason, (name, result.reason)
-    assert node.controller.params.cbm.k1_mps2 == 16.38  # dry entry, unchanged
+    table = load_gain_table()
+    assert node.controller.params.cbm.k1_mps2 == table['dry'].k1_mps2  # dry entry, unchanged
     (result,) = node.set_parameters([Parameter('surface', value='ice')])
     assert result.successful, result.reason
-    assert node.controller.params.cbm.k1_mps2 == 51.59
-    assert node.controller.params.cbm.release_delay_s == 0.056
+    assert node.controller.params.cbm.k1_mps2 == table['ice'].k1_mps2
+    assert node.controller.params.cbm.release_delay_s == table['ice'].release_delay_s
     results = node.set_parameters(
         [Parameter('k1_mps2', value=40.0), Parameter('r_boundaries', value=['R3', 'R5'])]
     )
@@ -403,7 +406,8 @@ def test_explicit_gains_override_the_table(ros_context):
     )
     try:
         cbm = node.controller.params.cbm
-        assert (cbm.k1_mps2, cbm.k3_mps2, cbm.release_delay_s) == (30.43, 30.43, 0.01)
+        snow = load_gain_table()['snow']
+        assert (cbm.k1_mps2, cbm.k3_mps2, cbm.release_delay_s) == (snow.k1_mps2, snow.k3_mps2, 0.01)
     finally:
         node.destroy_node()
 
@@ -543,7 +547,7 @@ def test_an_edited_params_file_changes_the_declared_defaults(ros_context, config
         assert {name: values[name] for name in edits} == edits
         cbm = node.controller.params.cbm
         assert (cbm.k1_mps2, cbm.k2_per_s, cbm.reference_decel_mps2) == (21.0, 3.25, 9.0)
-        assert cbm.k3_mps2 == 16.38  # still the dry entry of the gain table
+        assert cbm.k3_mps2 == load_gain_table()['dry'].k3_mps2  # still the table's dry entry
         assert node.fault_monitor.settings.fault_recovery_samples == 7
     finally:
         node.destroy_node()

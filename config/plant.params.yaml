@@ -11,4 +11,8 @@
     autostart: true                 # false: wait for the ~/start service (std_srvs/Trigger)
     wait_for_subscribers: 1         # plant/state subscriptions to wait for before step 0
     exit_on_finish: false           # shut down once the episode has finished
+    # QoS of plant/state: true, in lockstep mode: RELIABLE keep-last 5000 (a recorder, adapting to
+    # the offered QoS, writes every state; best-effort subscribers still match); false, and always
+    # in realtime mode: DESIGN.md's sensor-data QoS (best effort, keep-last 5)
+    reliable_streams: true
     time_offset_s: 0.0              # simulated time of step 0

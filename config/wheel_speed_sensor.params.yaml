@@ -6,3 +6,7 @@
 /**:
   ros__parameters:
     use_sim_time: true              # the plant's /clock (lock-step simulation)
+    # QoS of wheel/speed (read-only): true: RELIABLE keep-last 5000, for a plant in lockstep mode (a
+    # recorder, adapting to the offered QoS, writes every sample; best-effort subscribers such as
+    # the cbm node still match); false: DESIGN.md's sensor-data QoS, for a plant in realtime mode
+    reliable_streams: true

@@ -18,7 +18,13 @@ from rclpy.clock import ClockType
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from rclpy.qos import (
+    DurabilityPolicy,
+    HistoryPolicy,
+    QoSProfile,
+    ReliabilityPolicy,
+    qos_profile_sensor_data,
+)
 from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Float64
 from std_srvs.srv import Trigger
@@ -37,10 +43,12 @@ from ebike_abs_plant.node_params import (
 )
 from ebike_abs_plant.plant_node import (
     EXIT_LOCKSTEP_TIMEOUT,
+    STREAM_DEPTH,
     Phase,
     PlantEpisode,
     PlantModels,
     PlantNode,
+    stream_qos,
 )
 from ebike_abs_plant.valve_actuator_node import ValveActuatorNode
 from ebike_abs_plant.wheel_speed_sensor import initial_sensor_state, sample_sensor
@@ -330,6 +338,41 @@ def test_realtime_mode_runs_on_the_wall_clock(ros_context, ros_executor, make_no
     assert not peer.clock  # real time: the plant owns no clock
 
 
+def offered(node: Node, topic: str) -> tuple[ReliabilityPolicy, DurabilityPolicy]:
+    """Reliability and durability that ``node``'s publisher of ``topic`` offers (ROS graph)."""
+    (info,) = [
+        i for i in node.get_publishers_info_by_topic(topic) if i.node_name == node.get_name()
+    ]
+    return info.qos_profile.reliability, info.qos_profile.durability
+
+
+@pytest.mark.parametrize(
+    ('values', 'reliability'),
+    [
+        ({}, ReliabilityPolicy.RELIABLE),  # lock-step, reliable_streams true: the defaults
+        ({'reliable_streams': False}, ReliabilityPolicy.BEST_EFFORT),
+        ({'mode': 'realtime'}, ReliabilityPolicy.BEST_EFFORT),  # real time: always sensor data
+    ],
+)
+def test_plant_state_qos_follows_the_mode(ros_context, add_node, values, reliability):
+    plant = add_node(
+        PlantNode(context=ros_context, parameter_overrides=overrides(autostart=False, **values))
+    )
+    assert offered(plant, '/plant/state') == (reliability, DurabilityPolicy.VOLATILE)
+    assert plant.get_parameter('reliable_streams').value is values.get('reliable_streams', True)
+
+
+def test_plant_state_qos_changes_with_the_mode_between_episodes(ros_context, add_node):
+    plant = add_node(PlantNode(context=ros_context, parameter_overrides=overrides(autostart=False)))
+    qos = [offered(plant, '/plant/state')[0]]
+    for name, value in (('mode', 'realtime'), ('mode', 'lockstep'), ('reliable_streams', False)):
+        assert plant.set_parameters([Parameter(name, value=value)])[0].successful
+        qos.append(offered(plant, '/plant/state')[0])  # the publisher was re-created
+    reliable, best_effort = ReliabilityPolicy.RELIABLE, ReliabilityPolicy.BEST_EFFORT
+    assert qos == [reliable, best_effort, reliable, best_effort]
+    assert len(plant.get_publishers_info_by_topic('/plant/state')) == 1
+
+
 # ---------------------------------------------------------------- wheel_speed_sensor
 
 
@@ -408,6 +451,28 @@ def test_sensor_parameters_apply_at_the_next_episode(
     assert sensor.set_parameters([Parameter('teeth_per_revolution', value=24)])[0].successful
     assert peer.send(1, 20.0, 0.02).teeth_per_revolution == 48  # the episode keeps its sensor
     assert peer.send(0, 20.0, 0.0).teeth_per_revolution == 24
+
+
+@pytest.mark.parametrize(
+    ('reliable_streams', 'reliability'),
+    [(True, ReliabilityPolicy.RELIABLE), (False, ReliabilityPolicy.BEST_EFFORT)],
+)
+def test_sensor_qos_follows_reliable_streams(ros_context, add_node, reliable_streams, reliability):
+    sensor = add_node(
+        WheelSpeedSensorNode(
+            context=ros_context, parameter_overrides=overrides(reliable_streams=reliable_streams)
+        )
+    )
+    assert offered(sensor, '/wheel/speed') == (reliability, DurabilityPolicy.VOLATILE)
+    refused = sensor.set_parameters([Parameter('reliable_streams', value=not reliable_streams)])
+    assert not refused[0].successful and 'read-only' in refused[0].reason
+
+
+def test_stream_qos():
+    reliable = stream_qos(True)
+    assert reliable.reliability == ReliabilityPolicy.RELIABLE
+    assert reliable.history == HistoryPolicy.KEEP_LAST and reliable.depth == STREAM_DEPTH >= 1000
+    assert stream_qos(False) == qos_profile_sensor_data
 
 
 def test_ideal_sensor_reports_the_true_speed(ros_context, ros_executor, make_node, add_node):

@@ -4,6 +4,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 from contextlib import contextmanager
 
 import pytest
@@ -16,13 +17,14 @@ from rclpy.qos import (
     qos_profile_sensor_data,
 )
 from rosbags.highlevel import AnyReader
-from rosbags.interfaces import QosReliability
+from rosbags.interfaces import QosDurability, QosReliability
 from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Bool, Float64, String
 
 from ebike_abs_msgs.msg import PlantState, ValveCommand
+from ebike_abs_plant.plant_node import STREAM_DEPTH, stream_qos
 from ebike_abs_tuner.bag_io import read_bag
-from ebike_abs_tuner.recorder_node import Recorder, default_output_path
+from ebike_abs_tuner.recorder_node import HISTORY_DEPTH, Recorder, adapted_qos, default_output_path
 from ros_helpers import filled_message, spin_until, wait_for_match
 
 START_TIMEOUT_S = 30.0  # a node process starts in 0.3-0.4 s; generous for VM stalls
@@ -195,7 +197,7 @@ def test_sim_time_stamps_and_discovered_topic(tmp_path, ros_context, ros_executo
         clock = node.create_publisher(Clock, '/clock', 10)
         valve = node.create_publisher(ValveCommand, '/abs/valve_command', 10)
         text = node.create_publisher(String, '/custom/text', qos_profile_sensor_data)
-        assert not recorder.ready  # /custom/text has no known type and no publisher yet
+        assert not recorder.ready  # subscribed at a graph poll, once a publisher shows its QoS
         assert spin_until(ros_executor, lambda: recorder.ready, START_TIMEOUT_S)
         for publisher in (clock, valve, text):
             assert wait_for_match(ros_executor, publisher)
@@ -246,26 +248,117 @@ def test_default_output_path_is_timestamped_under_runs():
     assert str(path) == 'runs/20260102T030405Z/bag'
 
 
-def test_design_qos_applies_inside_an_episode_namespace(tmp_path, ros_context, ros_executor):
+def test_qos_adapts_to_the_publishers_inside_an_episode_namespace(
+    tmp_path, ros_context, ros_executor, make_node
+):
     bag = tmp_path / 'bag'
     recorder = Recorder(
         context=ros_context,
         namespace='/ep7',
         parameter_overrides=[
             Parameter('output_path', value=str(bag)),
-            Parameter('topics', value=['plant/state', 'abs/valve_command', 'clock']),
+            Parameter('topics', value=['plant/state', 'abs/valve_command', 'clock', 'lever']),
         ],
     )
-    # known types: subscribed at once, before any publisher exists
-    assert recorder.ready
-    assert set(recorder.matched_publisher_counts()) == {
-        '/ep7/plant/state',
-        '/ep7/abs/valve_command',
-        '/ep7/clock',
-    }
-    recorder.close()
-    recorder.destroy_node()
+    ros_executor.add_node(recorder)
+    try:
+        # no publisher yet: nothing to take the QoS from, so nothing is subscribed
+        assert not recorder.ready
+        assert recorder.matched_publisher_counts() == dict.fromkeys(
+            ['/ep7/plant/state', '/ep7/abs/valve_command', '/ep7/clock', '/ep7/lever'], 0
+        )
+        node = make_node('episode_publishers', namespace='/ep7')
+        publishers = [
+            node.create_publisher(PlantState, 'plant/state', stream_qos(True)),  # lock-step plant
+            node.create_publisher(ValveCommand, 'abs/valve_command', 10),
+            node.create_publisher(Clock, 'clock', 10),
+            node.create_publisher(Clock, 'clock', qos_profile_sensor_data),  # one best effort
+            node.create_publisher(Float64, 'lever', LATCHED),
+        ]
+        assert spin_until(ros_executor, lambda: recorder.ready, START_TIMEOUT_S), 'never ready'
+        for publisher in publishers:
+            assert wait_for_match(ros_executor, publisher), publisher.topic_name
+        assert recorder.matched_publisher_counts()['/ep7/clock'] == 2
+        (subscription,) = recorder.get_subscriptions_info_by_topic('/ep7/plant/state')
+        assert subscription.qos_profile.reliability == ReliabilityPolicy.RELIABLE
+    finally:
+        ros_executor.remove_node(recorder)
+        recorder.close()
+        recorder.destroy_node()
     with AnyReader([bag]) as reader:
         qos = {c.topic: c.ext.offered_qos_profiles[0] for c in reader.connections}
-    assert qos['/ep7/plant/state'].reliability == QosReliability.BEST_EFFORT
+    assert qos['/ep7/plant/state'].reliability == QosReliability.RELIABLE
+    assert qos['/ep7/plant/state'].depth == HISTORY_DEPTH >= STREAM_DEPTH
     assert qos['/ep7/abs/valve_command'].reliability == QosReliability.RELIABLE
+    assert qos['/ep7/clock'].reliability == QosReliability.BEST_EFFORT
+    assert qos['/ep7/lever'].durability == QosDurability.TRANSIENT_LOCAL
+    assert qos['/ep7/lever'].depth == 1
+
+
+def test_adapted_qos_matches_every_publisher():
+    reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+    latched = QoSProfile(
+        depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL
+    )
+    profile = adapted_qos([reliable, latched], 300)
+    assert profile.reliability == ReliabilityPolicy.RELIABLE
+    assert profile.durability == DurabilityPolicy.VOLATILE and profile.depth == 300
+    profile = adapted_qos([latched, latched], 300)
+    assert profile.durability == DurabilityPolicy.TRANSIENT_LOCAL and profile.depth == 1
+    profile = adapted_qos([reliable, qos_profile_sensor_data], 300)
+    assert profile.reliability == ReliabilityPolicy.BEST_EFFORT
+
+
+STREAM_STEPS = 3000  # 3 s at 1 kHz
+STALLS_S = ((0.5, 1.3), (1.8, 2.6))  # the recorder is stopped (SIGSTOP) over these windows
+
+
+def publish_1khz_with_stalls(publisher, process) -> None:
+    """Publish steps 0..STREAM_STEPS-1 at 1 kHz, stopping the recorder process in STALLS_S.
+
+    A stall of 0.8 s (800 samples) is longer than the recorder's transport queue holds: a
+    best-effort stream loses samples there, a reliable one has them sent again.
+    """
+    stops = [(start, signal.SIGSTOP) for start, _ in STALLS_S]
+    stops += [(end, signal.SIGCONT) for _, end in STALLS_S]
+    stops.sort()
+    started = time.monotonic()
+    try:
+        for step in range(STREAM_STEPS):
+            publisher.publish(PlantState(step=step))
+            while stops and time.monotonic() - started >= stops[0][0]:
+                process.send_signal(stops.pop(0)[1])
+            while time.monotonic() - started < (step + 1) * 1e-3:
+                pass
+    finally:
+        process.send_signal(signal.SIGCONT)
+
+
+@pytest.mark.parametrize('reliable', [True, False], ids=['reliable', 'best_effort'])
+def test_reliable_1khz_stream_is_complete_although_the_recorder_stalls(
+    tmp_path, make_node, ros_executor, reliable
+):
+    node = make_node('stream_publisher')
+    status = StatusListener(node)
+    plant = node.create_publisher(PlantState, '/plant/state', stream_qos(reliable))
+    bag = tmp_path / 'bag'
+    with recorder_process(f'output_path:={bag}', 'topics:=[/plant/state]') as process:
+        assert spin_until(ros_executor, lambda: status.ready, START_TIMEOUT_S), 'never ready'
+        assert wait_for_match(ros_executor, plant)
+        publish_1khz_with_stalls(plant, process)
+        # reliable: the lost samples come again with the next heartbeats (every 3 s); best
+        # effort: whatever got through is written within a few status periods
+        complete = spin_until(
+            ros_executor,
+            lambda: status.messages('/plant/state') == STREAM_STEPS,
+            START_TIMEOUT_S if reliable else 3.0,
+        )
+        process.send_signal(signal.SIGINT)
+        output, _ = process.communicate(timeout=START_TIMEOUT_S)
+    assert process.returncode == 0, output
+    steps = read_bag(bag)['/plant/state']['step'].tolist()
+    if reliable:
+        assert complete, f'recorder status: {status.values}'
+        assert steps == list(range(STREAM_STEPS))  # every step, in order
+    else:  # the control: the same stalls lose samples of a best-effort stream
+        assert not complete and len(steps) < STREAM_STEPS

@@ -7,7 +7,7 @@ eq. 2.1-2.16, :mod:`ebike_abs_plant.road` for the ISO 8608 profile of eq. 2.12,
 Topics (names relative to the node's namespace, except ``/clock``)
 
 * publishes ``/clock`` (rosgraph_msgs/Clock, reliable depth 10; lock-step mode only) and
-  ``plant/state`` (ebike_abs_msgs/PlantState, sensor-data QoS) every control period;
+  ``plant/state`` (ebike_abs_msgs/PlantState, QoS below) every control period;
 * subscribes ``abs/valve_state`` (ebike_abs_msgs/ValveState, reliable depth 10) and
   ``brake/lever_pressure`` (std_msgs/Float64 [bar], reliable transient-local depth 1): the latest
   value received replaces the lever target (as does a later change of ``lever_pressure_bar``);
@@ -23,8 +23,17 @@ Lock-step mode (``mode: lockstep``, deterministic, the default). Period ``k`` ha
    ``lever_pressure_at(k T, ...)``, held over the period (``substeps_per_period`` of the surface),
    exactly the order of the batch runner.
 
-``plant/state`` is best effort: while the ValveState for step k has not come, state k is
-published again every ``retransmit_period_s`` (wall clock). No progress for
+QoS of ``plant/state`` (:func:`stream_qos`): RELIABLE, keep-last :data:`STREAM_DEPTH`, volatile in
+lock-step mode with ``reliable_streams: true`` (the default): a simulation has nothing real-time
+about it, and a reliable subscriber (the recorder, like rosbag2, adapts to the offered QoS) gets
+every state unless it falls more than the depth behind. The loop's nodes subscribe with
+sensor-data QoS (best effort), which a reliable publisher serves as well. With
+``reliable_streams: false``, and always in real-time mode (a late sample is worthless to a
+real-time loop), it is DESIGN.md's sensor-data QoS (best effort, keep-last 5). A change of
+``mode`` or ``reliable_streams`` between episodes re-creates the publisher with its new QoS.
+
+While the ValveState for step k has not come, state k is published again every
+``retransmit_period_s`` (wall clock; a best-effort subscriber may have lost it). No progress for
 ``lockstep_timeout_s`` (wall clock) logs an ERROR naming the step waited on, publishes nothing
 more and exits with :data:`EXIT_LOCKSTEP_TIMEOUT`. The episode ends with the first state at or
 below the stop speed or at ``max_duration_s``; that state is published :data:`FINISHED_REPEATS`
@@ -55,8 +64,10 @@ from rclpy.clock import Clock, ClockType
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+from rclpy.publisher import Publisher
 from rclpy.qos import (
     DurabilityPolicy,
+    HistoryPolicy,
     QoSProfile,
     ReliabilityPolicy,
     qos_profile_sensor_data,
@@ -105,7 +116,11 @@ NODE_NAME = 'plant'
 LOCKSTEP = 'lockstep'
 REALTIME = 'realtime'
 MODES = (LOCKSTEP, REALTIME)
-FINISHED_REPEATS = 3  # the final state is sent this often (the state stream is best effort)
+FINISHED_REPEATS = 3  # the final state is sent this often (best-effort subscribers may lose it)
+#: History of a reliable 1 kHz stream: 5 s of samples. A reader that lost some (its process
+#: starved, its transport queue full) asks for them again when the writer's next heartbeat comes
+#: (Fast DDS: every 3 s by default), so the writer must still hold them by then.
+STREAM_DEPTH = 5000
 EXIT_LOCKSTEP_TIMEOUT = 1
 SUBSCRIBER_POLL_S = 0.02  # wall-clock poll period while waiting for subscribers
 WAIT_LOG_PERIOD_S = 5.0
@@ -152,6 +167,13 @@ RUN_SPECS = (
         1000,
     ),
     ParameterSpec('exit_on_finish', False, 'shut the node down when the episode has finished'),
+    ParameterSpec(
+        'reliable_streams',
+        True,
+        f'lock-step mode: publish plant/state reliable (keep-last {STREAM_DEPTH}) so that a '
+        "recorder gets every state; false, and always in real-time mode: DESIGN.md's sensor-data "
+        'QoS (best effort)',
+    ),
     ParameterSpec('time_offset_s', 0.0, 'simulated time of step 0, s', 0.0, 1.0e6),
 )
 
@@ -184,6 +206,7 @@ class PlantSettings:
     autostart: bool
     wait_for_subscribers: int
     exit_on_finish: bool
+    reliable_streams: bool
     time_offset_s: float
 
     @classmethod
@@ -192,6 +215,11 @@ class PlantSettings:
         scenario = Scenario(**{name: values[name] for name in SCENARIO_DESCRIPTIONS})
         run = {spec.name: values[spec.name] for spec in RUN_SPECS}
         return cls(scenario=scenario, **run)
+
+    @property
+    def reliable_state(self) -> bool:
+        """``plant/state`` is published RELIABLE: in lock-step mode with ``reliable_streams``."""
+        return self.reliable_streams and self.mode == LOCKSTEP
 
 
 class PlantEpisode:
@@ -392,7 +420,7 @@ class PlantNode(Node):
         PlantEpisode(default, self._models, default.lever_pressure_bar).advance(True, False)
 
         self._clock_pub = self.create_publisher(ClockMessage, '/clock', 10)
-        self._state_pub = self.create_publisher(PlantState, 'plant/state', qos_profile_sensor_data)
+        self._state_pub = self._create_state_publisher()
         self._valve_sub = self.create_subscription(
             ValveState, 'abs/valve_state', self._on_valve_state, 10
         )
@@ -427,6 +455,11 @@ class PlantNode(Node):
                 '(in real-time mode the plant publishes no /clock)'
             )
 
+    def _create_state_publisher(self) -> Publisher:
+        return self.create_publisher(
+            PlantState, 'plant/state', stream_qos(self._settings.reliable_state)
+        )
+
     def _check_parameters(self, parameters: list[Parameter]) -> SetParametersResult:
         names = [parameter.name for parameter in parameters]
         if self._phase in (Phase.RUNNING, Phase.FINISHING):
@@ -449,7 +482,13 @@ class PlantNode(Node):
 
     def _apply_parameters(self, parameters: list[Parameter]) -> None:
         values = {name: self.get_parameter(name).value for name in self._specs}
+        reliable_state = self._settings.reliable_state
         self._settings = PlantSettings.from_values(values)
+        if self._settings.reliable_state != reliable_state:
+            # between episodes only (_check_parameters): subscribers match the new one before the
+            # next episode starts (_poll_subscribers)
+            self.destroy_publisher(self._state_pub)
+            self._state_pub = self._create_state_publisher()
         if any(parameter.name == 'lever_pressure_bar' for parameter in parameters):
             self._lever_target_bar = self._settings.scenario.lever_pressure_bar
 
@@ -640,6 +679,26 @@ class PlantNode(Node):
         """Destroy ``timer`` if there is one; returns None for the attribute that held it."""
         if timer is not None:
             self.destroy_timer(timer)
+
+
+def stream_qos(reliable: bool) -> QoSProfile:
+    """QoS of a 1 kHz stream of the simulation (``plant/state``, ``wheel/speed``).
+
+    Parameters
+    ----------
+    reliable : bool
+        True: RELIABLE, keep-last :data:`STREAM_DEPTH`, volatile (lossless for a reader that
+        subscribes reliable with as deep a queue and falls behind by less than the depth); False:
+        DESIGN.md's sensor-data QoS (best effort, keep-last 5).
+    """
+    if not reliable:
+        return qos_profile_sensor_data
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST,
+        depth=STREAM_DEPTH,
+        reliability=ReliabilityPolicy.RELIABLE,
+        durability=DurabilityPolicy.VOLATILE,
+    )
 
 
 def main(args: list[str] | None = None) -> int:

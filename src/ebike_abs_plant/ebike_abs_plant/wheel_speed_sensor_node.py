@@ -1,19 +1,26 @@
 """ROS 2 node ``wheel_speed_sensor``: the wheel-speed sensor between the plant and the controller.
 
-Subscribes ``plant/state`` (ebike_abs_msgs/PlantState) and publishes ``wheel/speed``
-(ebike_abs_msgs/WheelSpeed), both with sensor-data QoS (names relative to the node's namespace).
+Subscribes ``plant/state`` (ebike_abs_msgs/PlantState) with sensor-data QoS (best effort: it
+matches the plant's reliable and best-effort publishers alike) and publishes ``wheel/speed``
+(ebike_abs_msgs/WheelSpeed) with the plant's stream QoS
+(:func:`ebike_abs_plant.plant_node.stream_qos`): with ``reliable_streams: true`` (the default, for
+a plant in lock-step) RELIABLE keep-last ``STREAM_DEPTH`` (5000), so that a recorder gets every
+sample; with ``false`` (for a plant in real-time mode, which publishes best effort) DESIGN.md's
+sensor-data QoS. ``reliable_streams`` is read-only: the QoS is fixed when the node starts. Names
+are relative to the node's namespace.
+
 On each state it calls :func:`ebike_abs_plant.wheel_speed_sensor.sample_sensor` with the state's
 true ``wheel_speed_radps`` and ``wheel_angle_rad`` at the state's stamp, and publishes the
 measurement with the state's ``step`` and stamp and the raw tone-wheel fields
 (:func:`~ebike_abs_plant.wheel_speed_sensor.sensor_fields`).
 
-Idempotent for the lock-step handshake: a state with the same step as the last one processed (a
-retransmit of the best-effort state stream) is answered with the previous WheelSpeed again without
-touching the sensor state; a step going back to 0 (a new episode) resets the sensor; an older step
-is dropped. Parameter changes are validated at once and take effect at the next reset.
+Idempotent for the lock-step handshake: a state with the same step as the last one processed (the
+plant re-sends state k until it is answered) is answered with the previous WheelSpeed again
+without touching the sensor state; a step going back to 0 (a new episode) resets the sensor; an
+older step is dropped. Parameter changes are validated at once and take effect at the next reset.
 
-Parameters: those of ``config/sensor.yaml`` (defaults from there) and ``seed`` (default: the
-``seed`` of ``config/simulation.yaml``).
+Parameters: those of ``config/sensor.yaml`` (defaults from there), ``seed`` (default: the
+``seed`` of ``config/simulation.yaml``) and ``reliable_streams``.
 """
 
 from __future__ import annotations
@@ -47,6 +54,7 @@ from ebike_abs_plant.node_params import (
     spin,
     stamp_seconds,
 )
+from ebike_abs_plant.plant_node import STREAM_DEPTH, stream_qos
 from ebike_abs_plant.scenario import load_simulation_settings
 from ebike_abs_plant.wheel_speed_sensor import (
     MODES,
@@ -69,6 +77,7 @@ SENSOR_DESCRIPTIONS = {
     'speed_noise_radps': 'ideal mode: standard deviation of white speed noise, rad/s',
 }
 SENSOR_MAXIMA = {'sample_rate_hz': 1.0e6}
+RELIABLE_STREAMS = 'reliable_streams'
 
 
 class WheelSpeedSensorNode(Node):
@@ -98,6 +107,13 @@ class WheelSpeedSensorNode(Node):
                 choices={'mode': MODES},
             ),
             ParameterSpec('seed', seed, 'sensor-noise seed', 0, SEED_MAX),
+            ParameterSpec(
+                RELIABLE_STREAMS,
+                True,
+                f'publish wheel/speed reliable (keep-last {STREAM_DEPTH}; for a plant in '
+                "lock-step) so that a recorder gets every sample; false: DESIGN.md's sensor-data "
+                'QoS (best effort); read-only',
+            ),
         ]
         self._specs = {spec.name: spec for spec in specs}
         self._sensor, self._sensor_array = self._build(declare_parameters(self, specs))
@@ -111,7 +127,8 @@ class WheelSpeedSensorNode(Node):
         # compile the kernel now, not on the first sample of the handshake
         sample_sensor(0, initial_sensor_state(1), 0.0, 0.0, 0.0, self._sensor_array)
 
-        self._publisher = self.create_publisher(WheelSpeed, 'wheel/speed', qos_profile_sensor_data)
+        reliable = self.get_parameter(RELIABLE_STREAMS).value
+        self._publisher = self.create_publisher(WheelSpeed, 'wheel/speed', stream_qos(reliable))
         self.create_subscription(PlantState, 'plant/state', self._on_state, qos_profile_sensor_data)
         self.add_on_set_parameters_callback(self._check_parameters)
 
@@ -126,6 +143,10 @@ class WheelSpeedSensorNode(Node):
         return sensor, sensor.as_array(int(values['seed']))
 
     def _check_parameters(self, parameters: list[Parameter]) -> SetParametersResult:
+        if any(parameter.name == RELIABLE_STREAMS for parameter in parameters):
+            return refuse(
+                f'{RELIABLE_STREAMS} is read-only: the QoS of wheel/speed is fixed at start'
+            )
         current = {name: self.get_parameter(name).value for name in self._specs}
         try:
             self._pending = self._build({**current, **changed_values(parameters, self._specs)})

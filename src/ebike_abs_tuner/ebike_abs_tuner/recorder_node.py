@@ -1,18 +1,27 @@
 """``recorder`` node: writes the ABS graph's topics to a rosbag2 through :mod:`bag_io`.
 
-Subscribes with ``raw=True`` (CDR bytes are written as they arrive, nothing is deserialised) using
-the QoS of DESIGN.md: sensor data (best effort) for ``/plant/state`` and ``/wheel/speed``, reliable
-for the valve topics, transient local depth 1 for ``/brake/lever_pressure``. Names count relative
-to the node's namespace, so an episode's ``/<ns>/plant/state`` is recorded like ``/plant/state``.
-Other topics are subscribed as soon as the ROS graph shows a publisher (type and a compatible
-QoS taken from it).
+Subscribes with ``raw=True`` (CDR bytes are written as they arrive, nothing is deserialised).
+Names count relative to the node's namespace, so an episode's ``/<ns>/plant/state`` is recorded
+like ``/plant/state``.
 
-Readiness: once every requested topic is subscribed, the node publishes ``True`` on the latched
-``~/ready`` (std_msgs/Bool) and logs ``recorder ready``; :meth:`Recorder.matched_publisher_counts`
-tells how many publishers each subscription sees, so a runner can wait for the match before it
-starts an episode. Every second (wall clock) and on readiness it publishes its status on
-``/diagnostics`` (diagnostic_msgs/DiagnosticArray): bag path, per topic the matched publishers and
-the messages written so far.
+Adaptive QoS, as rosbag2 records: a topic is subscribed once the ROS graph shows a publisher of it
+(checked every ``GRAPH_POLL_PERIOD_S``), with the type and the QoS its publishers offer
+(:func:`adapted_qos`, from ``get_publishers_info_by_topic``): RELIABLE when every publisher offers
+reliable (so a reader that falls behind loses nothing: the plant's lock-step streams), else best
+effort; TRANSIENT_LOCAL (depth 1) when every publisher is transient local (a latched lever
+pressure published before the recorder started is recorded), else volatile with a deep queue
+(``history_depth``). That QoS is stored as the topic's offered QoS in the bag's metadata (what
+``ros2 bag play`` republishes with). A publisher that appears later and offers a QoS the
+subscription cannot match (best effort to a reliable subscription) is reported by rclpy's
+incompatible-QoS warning and not recorded, as in rosbag2.
+
+Readiness: once every requested topic is subscribed (so each has had a publisher), the node
+publishes ``True`` on the latched ``~/ready`` (std_msgs/Bool) and logs ``recorder ready``;
+:meth:`Recorder.matched_publisher_counts` tells how many publishers each subscription has matched,
+so a runner can wait for the match before it starts an episode. Every second (wall clock), on
+readiness and whenever a matched count changes it publishes its status on ``/diagnostics``
+(diagnostic_msgs/DiagnosticArray): bag path, per topic the matched publishers and the messages
+written so far.
 
 Shutdown: ``main`` installs handlers for SIGINT and SIGTERM that only flag the request; the spin
 loop sees it within ``STOP_CHECK_PERIOD_S``, stops taking callbacks and closes the bag in
@@ -41,7 +50,7 @@ from std_msgs.msg import Bool
 
 from ebike_abs_tuner.bag_io import STORAGES, BagError, BagWriter, offered_qos
 
-#: The ABS graph's topics (DESIGN.md) and their types.
+#: The ABS graph's topics (DESIGN.md).
 DEFAULT_TOPICS = (
     '/clock',
     '/plant/state',
@@ -52,32 +61,11 @@ DEFAULT_TOPICS = (
     '/brake/lever_pressure',
     '/diagnostics',
 )
-KNOWN_TYPES = {
-    '/clock': 'rosgraph_msgs/msg/Clock',
-    '/plant/state': 'ebike_abs_msgs/msg/PlantState',
-    '/wheel/speed': 'ebike_abs_msgs/msg/WheelSpeed',
-    '/abs/valve_command': 'ebike_abs_msgs/msg/ValveCommand',
-    '/abs/valve_state': 'ebike_abs_msgs/msg/ValveState',
-    '/abs/status': 'ebike_abs_msgs/msg/AbsStatus',
-    '/brake/lever_pressure': 'std_msgs/msg/Float64',
-    '/diagnostics': 'diagnostic_msgs/msg/DiagnosticArray',
-}
-#: (reliable, transient_local) per topic, DESIGN.md; /clock best effort so that it matches a
-#: clock publisher of either reliability.
-KNOWN_QOS = {
-    '/clock': (False, False),
-    '/plant/state': (False, False),
-    '/wheel/speed': (False, False),
-    '/abs/valve_command': (True, False),
-    '/abs/valve_state': (True, False),
-    '/abs/status': (True, False),
-    '/brake/lever_pressure': (True, True),
-    '/diagnostics': (True, False),
-}
-GRAPH_POLL_PERIOD_S = 0.25  # wall-clock period of the graph check (steady clock: sim-time proof)
+GRAPH_POLL_PERIOD_S = 0.1  # wall-clock period of the graph check (steady clock: sim-time proof)
 STATUS_PERIOD_S = 1.0  # wall-clock period of the /diagnostics status
 STOP_CHECK_PERIOD_S = 0.1  # longest wait of one spin before a stop request is seen
 LATCHED_DEPTH = 1
+HISTORY_DEPTH = 5000  # as deep as the plant's reliable streams (plant_node.STREAM_DEPTH)
 
 
 class Recorder(Node):
@@ -92,7 +80,9 @@ class Recorder(Node):
     topics : list[str]
         Topics to record; default: all topics of the ABS graph.
     history_depth : int
-        Subscription queue depth of volatile topics (deep, so executor stalls drop nothing).
+        Subscription queue depth of volatile topics: deep, so that executor stalls drop nothing
+        and what a reliable publisher re-sends to a recorder that fell behind fits in it (as deep
+        as the plant's reliable streams, ``ebike_abs_plant.plant_node.STREAM_DEPTH``).
 
     Raises
     ------
@@ -125,7 +115,7 @@ class Recorder(Node):
         ).value
         self._history_depth = self.declare_parameter(
             'history_depth',
-            1000,
+            HISTORY_DEPTH,
             ParameterDescriptor(
                 description='Subscription queue depth of volatile topics', read_only=True
             ),
@@ -150,10 +140,6 @@ class Recorder(Node):
         self._ready = False
         self._ready_publisher.publish(Bool(data=False))
         self._status_publisher = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
-        for topic in self._wanted:
-            design_name = self._design_name(topic)
-            if design_name in KNOWN_TYPES:
-                self._subscribe(topic, KNOWN_TYPES[design_name], KNOWN_QOS[design_name])
         self.get_logger().info(f'recording {len(self._wanted)} topics to {path} ({storage})')
         self._poll_graph()
         steady = Clock(clock_type=ClockType.STEADY_TIME)
@@ -167,7 +153,7 @@ class Recorder(Node):
 
     @property
     def ready(self) -> bool:
-        """Whether every requested topic is subscribed."""
+        """Whether every requested topic is subscribed (with its publishers' QoS)."""
         return self._ready
 
     def matched_publisher_counts(self) -> dict[str, int]:
@@ -215,27 +201,22 @@ class Recorder(Node):
             f'bag {self._writer.path} closed ({summary or "no topics"})'
         )
 
-    def _subscribe(self, topic: str, msgtype: str, qos: tuple[bool, bool]) -> None:
-        """Create a raw subscription and the bag connection of one topic."""
+    def _subscribe(self, topic: str, msgtype: str, offers: list[QoSProfile]) -> None:
+        """Create the raw subscription and bag connection of a topic, its QoS adapted to offers."""
         message_class = _message_class(msgtype)
         if message_class is None or msgtype not in self._writer.typestore.fielddefs:
             if topic not in self._unrecordable:
                 self._unrecordable.add(topic)
                 self.get_logger().error(f'cannot record {topic}: type {msgtype} is not known')
             return
-        reliable, transient_local = qos
-        depth = LATCHED_DEPTH if transient_local else self._history_depth
+        profile = adapted_qos(offers, self._history_depth)
+        reliable = profile.reliability == ReliabilityPolicy.RELIABLE
+        transient_local = profile.durability == DurabilityPolicy.TRANSIENT_LOCAL
         self._writer.add_topic(
             topic,
             msgtype,
-            qos=offered_qos(reliable=reliable, transient_local=transient_local, depth=depth),
-        )
-        profile = QoSProfile(
-            history=HistoryPolicy.KEEP_LAST,
-            depth=depth,
-            reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
-            durability=(
-                DurabilityPolicy.TRANSIENT_LOCAL if transient_local else DurabilityPolicy.VOLATILE
+            qos=offered_qos(
+                reliable=reliable, transient_local=transient_local, depth=profile.depth
             ),
         )
         self._recorded[topic] = self.create_subscription(
@@ -245,6 +226,11 @@ class Recorder(Node):
             profile,
             raw=True,
         )
+        self.get_logger().info(
+            f'{topic}: subscribed {"reliable" if reliable else "best effort"}, '
+            f'{"transient local" if transient_local else "volatile"}, depth {profile.depth} '
+            f'(offered by {len(offers)} publisher(s))'
+        )
 
     def _record(self, topic: str, data: bytes) -> None:
         """Write one message, stamped with the node's ROS time (simulated under use_sim_time)."""
@@ -252,42 +238,46 @@ class Recorder(Node):
             self._writer.write_raw(topic, data, self.get_clock().now().nanoseconds)
 
     def _poll_graph(self) -> None:
-        """Subscribe topics whose type the graph now shows; report readiness and matches."""
+        """Subscribe topics that now have a publisher; report readiness and matches."""
         pending = [t for t in self._wanted if t not in self._recorded]
         if pending:
             graph = dict(self.get_topic_names_and_types())
             for topic in pending:
                 if topic in self._unrecordable or not graph.get(topic):
                     continue
-                if self.count_publishers(topic) == 0:
-                    continue  # only subscribers so far: wait for a publisher to take its QoS
-                msgtype = graph[topic][0]
-                qos = KNOWN_QOS.get(self._design_name(topic)) or self._publisher_qos(topic)
-                self._subscribe(topic, msgtype, qos)
+                offers = [info.qos_profile for info in self.get_publishers_info_by_topic(topic)]
+                if offers:  # only subscribers so far: wait for a publisher to take its QoS
+                    self._subscribe(topic, graph[topic][0], offers)
         if not self._ready and all(t in self._recorded for t in self._wanted):
             self._ready = True
             self._ready_publisher.publish(Bool(data=True))
             self.get_logger().info('recorder ready')
             self.publish_status()
         matched = self.matched_publisher_counts()
-        for topic, count in matched.items():
-            if count != self._matched.get(topic, 0):
-                self.get_logger().info(f'{topic}: {count} publisher(s) matched')
-        self._matched = matched
+        if matched != self._matched:
+            for topic, count in matched.items():
+                if count != self._matched.get(topic, 0):
+                    self.get_logger().info(f'{topic}: {count} publisher(s) matched')
+            self._matched = matched
+            self.publish_status()
 
-    def _design_name(self, topic: str) -> str:
-        """Name of a resolved topic without the node's namespace (/ep/clock -> /clock)."""
-        namespace = self.get_namespace()
-        if namespace != '/' and topic.startswith(namespace + '/'):
-            return topic[len(namespace) :]
-        return topic
 
-    def _publisher_qos(self, topic: str) -> tuple[bool, bool]:
-        """(reliable, transient_local) compatible with every publisher of ``topic``."""
-        infos = self.get_publishers_info_by_topic(topic)
-        reliable = all(i.qos_profile.reliability == ReliabilityPolicy.RELIABLE for i in infos)
-        latched = all(i.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL for i in infos)
-        return reliable, latched
+def adapted_qos(offers: list[QoSProfile], history_depth: int) -> QoSProfile:
+    """QoS of a subscription that matches every one of ``offers`` (rosbag2's adaptive rule).
+
+    RELIABLE only when every publisher offers reliable, TRANSIENT_LOCAL (depth
+    :data:`LATCHED_DEPTH`) only when every publisher is transient local: a stricter request would
+    not match the others. A volatile subscription keeps ``history_depth`` messages (discovery does
+    not tell a publisher's history depth).
+    """
+    reliable = all(qos.reliability == ReliabilityPolicy.RELIABLE for qos in offers)
+    latched = all(qos.durability == DurabilityPolicy.TRANSIENT_LOCAL for qos in offers)
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST,
+        depth=LATCHED_DEPTH if latched else history_depth,
+        reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
+        durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE,
+    )
 
 
 def default_output_path(now: datetime | None = None) -> Path:

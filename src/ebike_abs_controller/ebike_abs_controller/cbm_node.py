@@ -53,7 +53,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import ParameterDescriptor, ParameterType, SetParametersResult
 from rclpy.exceptions import (
@@ -61,7 +60,6 @@ from rclpy.exceptions import (
     InvalidParameterValueException,
     ParameterUninitializedException,
 )
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import qos_profile_sensor_data
@@ -87,11 +85,10 @@ from ebike_abs_plant.node_params import (
     accept,
     classify_step,
     declare_parameters,
-    make_executor,
     refuse,
-    report_startup_error,
-    spin,
+    run_node,
     stamp_seconds,
+    stream_qos,
 )
 from ebike_abs_plant.parameters import load_bike_params
 from ebike_abs_plant.valve_timing import COMMAND_APPLY, COMMAND_NAMES
@@ -267,7 +264,10 @@ class AbsControllerNode(Node):
         self._controller.step(0.0, 0.0, False)  # compile the kernel before the first sample
         self._controller.reset()
 
-        self._command_publisher = self.create_publisher(ValveCommand, 'abs/valve_command', 10)
+        # reliable and deep: a command per sample, none lost to a recorder that falls behind
+        self._command_publisher = self.create_publisher(
+            ValveCommand, 'abs/valve_command', stream_qos(True)
+        )
         self._status_publisher = self.create_publisher(AbsStatus, 'abs/status', 10)
         self._diagnostics_publisher = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         self.create_timer(1.0 / status_rate_hz, self._publish_status)
@@ -586,27 +586,9 @@ class CbmNode(AbsControllerNode):
         self._answer(sample.header, sample.step, sample.wheel_speed_radps, sample.valid, math.nan)
 
 
-def run(node_factory: Any, node_name: str, args: list[str] | None = None) -> int:
-    """Init rclpy, build and spin a node until shutdown (ros2/demos pattern); the exit code."""
-    rclpy.init(args=args)
-    try:
-        node = node_factory()
-        executor = make_executor()
-    except ConfigError as error:
-        return report_startup_error(node_name, error)
-    try:
-        spin(node, executor)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
-
-
 def main(args: list[str] | None = None) -> int:
     """Run the ``cbm`` node; returns its exit code (2 on bad parameters)."""
-    return run(CbmNode, NODE_NAME, args)
+    return run_node(CbmNode, NODE_NAME, args)
 
 
 if __name__ == '__main__':

@@ -27,9 +27,9 @@ from typing import Any
 
 from rclpy.qos import qos_profile_sensor_data
 
-from ebike_abs_controller.cbm_node import AbsControllerNode, run
+from ebike_abs_controller.cbm_node import AbsControllerNode
 from ebike_abs_msgs.msg import PlantState
-from ebike_abs_plant.node_params import ParameterSpec
+from ebike_abs_plant.node_params import ParameterSpec, run_node
 
 NODE_NAME = 'reference_controller'
 CONTROLLERS = ('bangbang', 'oracle')
@@ -86,7 +86,7 @@ class ReferenceControllerNode(AbsControllerNode):
 
 def main(args: list[str] | None = None) -> int:
     """Run the ``reference_controller`` node; returns its exit code (2 on bad parameters)."""
-    return run(ReferenceControllerNode, NODE_NAME, args)
+    return run_node(ReferenceControllerNode, NODE_NAME, args)
 
 
 if __name__ == '__main__':

@@ -16,7 +16,7 @@ import enum
 import math
 import os
 import re
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -35,10 +35,17 @@ from rclpy.exceptions import (
     InvalidParameterValueException,
     ParameterException,
 )
-from rclpy.executors import Executor, SingleThreadedExecutor
+from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedExecutor
 from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+from rclpy.qos import (
+    DurabilityPolicy,
+    HistoryPolicy,
+    QoSProfile,
+    ReliabilityPolicy,
+    qos_profile_sensor_data,
+)
 
 from ebike_abs_plant.config import ConfigError
 
@@ -292,3 +299,52 @@ def _reason(error: ParameterException, spec: ParameterSpec) -> str:
     """The message of an rclpy parameter exception without its generic head and name tail."""
     text = str(error).removesuffix(f': {spec.name}')
     return text.split('Reason: ', 1)[-1]
+
+
+#: History of a reliable 1 kHz stream: 5 s of samples. A reader that lost some (its process
+#: starved, its transport queue full) asks for them again when the writer's next heartbeat comes
+#: (Fast DDS: every 3 s by default), so the writer must still hold them by then.
+STREAM_DEPTH = 5000
+
+
+def stream_qos(reliable: bool) -> QoSProfile:
+    """QoS of a 1 kHz stream of the simulation (``plant/state``, ``wheel/speed``).
+
+    Parameters
+    ----------
+    reliable : bool
+        True: RELIABLE, keep-last :data:`STREAM_DEPTH`, volatile (lossless for a reader that
+        subscribes reliable with as deep a queue and falls behind by less than the depth); False:
+        DESIGN.md's sensor-data QoS (best effort, keep-last 5).
+    """
+    if not reliable:
+        return qos_profile_sensor_data
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST,
+        depth=STREAM_DEPTH,
+        reliability=ReliabilityPolicy.RELIABLE,
+        durability=DurabilityPolicy.VOLATILE,
+    )
+
+
+def run_node(node_factory: Callable[[], Node], node_name: str, args: list[str] | None) -> int:
+    """``main()`` of every node, the ros2/demos (Jazzy) pattern; returns the exit code.
+
+    rclpy.init, build the node (a bad parameter: one line naming it, exit code 2), spin until
+    shutdown or Ctrl-C (KeyboardInterrupt, ExternalShutdownException), then destroy the node and
+    ``try_shutdown``. The exit code is the node's ``exit_code`` attribute if it has one, else 0.
+    """
+    rclpy.init(args=args)
+    try:
+        node = node_factory()
+        executor = make_executor()
+    except ConfigError as error:
+        return report_startup_error(node_name, error)
+    try:
+        spin(node, executor)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return int(getattr(node, 'exit_code', 0))

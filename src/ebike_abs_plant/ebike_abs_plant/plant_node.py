@@ -57,20 +57,16 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
-import rclpy
 from builtin_interfaces.msg import Time
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.publisher import Publisher
 from rclpy.qos import (
     DurabilityPolicy,
-    HistoryPolicy,
     QoSProfile,
     ReliabilityPolicy,
-    qos_profile_sensor_data,
 )
 from rclpy.timer import Timer
 from rosgraph_msgs.msg import Clock as ClockMessage
@@ -83,6 +79,7 @@ from ebike_abs_plant.config import ConfigError
 from ebike_abs_plant.node_params import (
     NS_PER_S,
     SEED_MAX,
+    STREAM_DEPTH,
     ParameterError,
     ParameterSpec,
     ParameterValue,
@@ -90,10 +87,9 @@ from ebike_abs_plant.node_params import (
     changed_values,
     dataclass_specs,
     declare_parameters,
-    make_executor,
     refuse,
-    report_startup_error,
-    spin,
+    run_node,
+    stream_qos,
 )
 from ebike_abs_plant.parameters import BikeParams, load_bike_params
 from ebike_abs_plant.road import (
@@ -117,10 +113,6 @@ LOCKSTEP = 'lockstep'
 REALTIME = 'realtime'
 MODES = (LOCKSTEP, REALTIME)
 FINISHED_REPEATS = 3  # the final state is sent this often (best-effort subscribers may lose it)
-#: History of a reliable 1 kHz stream: 5 s of samples. A reader that lost some (its process
-#: starved, its transport queue full) asks for them again when the writer's next heartbeat comes
-#: (Fast DDS: every 3 s by default), so the writer must still hold them by then.
-STREAM_DEPTH = 5000
 EXIT_LOCKSTEP_TIMEOUT = 1
 SUBSCRIBER_POLL_S = 0.02  # wall-clock poll period while waiting for subscribers
 WAIT_LOG_PERIOD_S = 5.0
@@ -681,42 +673,9 @@ class PlantNode(Node):
             self.destroy_timer(timer)
 
 
-def stream_qos(reliable: bool) -> QoSProfile:
-    """QoS of a 1 kHz stream of the simulation (``plant/state``, ``wheel/speed``).
-
-    Parameters
-    ----------
-    reliable : bool
-        True: RELIABLE, keep-last :data:`STREAM_DEPTH`, volatile (lossless for a reader that
-        subscribes reliable with as deep a queue and falls behind by less than the depth); False:
-        DESIGN.md's sensor-data QoS (best effort, keep-last 5).
-    """
-    if not reliable:
-        return qos_profile_sensor_data
-    return QoSProfile(
-        history=HistoryPolicy.KEEP_LAST,
-        depth=STREAM_DEPTH,
-        reliability=ReliabilityPolicy.RELIABLE,
-        durability=DurabilityPolicy.VOLATILE,
-    )
-
-
 def main(args: list[str] | None = None) -> int:
     """Run the plant node; returns its exit code (0, 1 on lock-step timeout, 2 on bad input)."""
-    rclpy.init(args=args)
-    try:
-        node = PlantNode()
-        executor = make_executor()
-    except ConfigError as error:
-        return report_startup_error(NODE_NAME, error)
-    try:
-        spin(node, executor)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
-    return node.exit_code
+    return run_node(PlantNode, NODE_NAME, args)
 
 
 if __name__ == '__main__':

@@ -21,9 +21,7 @@ from __future__ import annotations
 import sys
 
 import numpy as np
-import rclpy
 from rcl_interfaces.msg import SetParametersResult
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from std_msgs.msg import Header
@@ -39,12 +37,11 @@ from ebike_abs_plant.node_params import (
     classify_step,
     dataclass_specs,
     declare_parameters,
-    make_executor,
     refuse,
-    report_startup_error,
+    run_node,
     seconds_stamp,
-    spin,
     stamp_seconds,
+    stream_qos,
 )
 
 NODE_NAME = 'valve_actuator'
@@ -92,7 +89,8 @@ class ValveActuatorNode(Node):
         # compile the kernel now, not on the first command of the handshake
         vt.update_valves(0, vt.initial_valve_state(1), vt.COMMAND_APPLY, 0.0, self._valve_array)
 
-        self._publisher = self.create_publisher(ValveState, 'abs/valve_state', 10)
+        # reliable and deep (stream_qos): no state lost to a recorder that falls behind
+        self._publisher = self.create_publisher(ValveState, 'abs/valve_state', stream_qos(True))
         self.create_subscription(ValveCommand, 'abs/valve_command', self._on_command, 10)
         self.add_on_set_parameters_callback(self._check_parameters)
 
@@ -156,20 +154,7 @@ class ValveActuatorNode(Node):
 
 def main(args: list[str] | None = None) -> int:
     """Run the valve_actuator node; returns its exit code (2 on bad input)."""
-    rclpy.init(args=args)
-    try:
-        node = ValveActuatorNode()
-        executor = make_executor()
-    except ConfigError as error:
-        return report_startup_error(NODE_NAME, error)
-    try:
-        spin(node, executor)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
-    return node.exit_code
+    return run_node(ValveActuatorNode, NODE_NAME, args)
 
 
 if __name__ == '__main__':

@@ -3,7 +3,7 @@
 Subscribes ``plant/state`` (ebike_abs_msgs/PlantState) with sensor-data QoS (best effort: it
 matches the plant's reliable and best-effort publishers alike) and publishes ``wheel/speed``
 (ebike_abs_msgs/WheelSpeed) with the plant's stream QoS
-(:func:`ebike_abs_plant.plant_node.stream_qos`): with ``reliable_streams: true`` (the default, for
+(:func:`ebike_abs_plant.node_params.stream_qos`): with ``reliable_streams: true`` (the default, for
 a plant in lock-step) RELIABLE keep-last ``STREAM_DEPTH`` (5000), so that a recorder gets every
 sample; with ``false`` (for a plant in real-time mode, which publishes best effort) DESIGN.md's
 sensor-data QoS. ``reliable_streams`` is read-only: the QoS is fixed when the node starts. Names
@@ -28,9 +28,7 @@ from __future__ import annotations
 import sys
 
 import numpy as np
-import rclpy
 from rcl_interfaces.msg import SetParametersResult
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import qos_profile_sensor_data
@@ -40,6 +38,7 @@ from ebike_abs_msgs.msg import PlantState, WheelSpeed
 from ebike_abs_plant.config import ConfigError, from_mapping
 from ebike_abs_plant.node_params import (
     SEED_MAX,
+    STREAM_DEPTH,
     ParameterSpec,
     ParameterValue,
     StepKind,
@@ -48,13 +47,11 @@ from ebike_abs_plant.node_params import (
     classify_step,
     dataclass_specs,
     declare_parameters,
-    make_executor,
     refuse,
-    report_startup_error,
-    spin,
+    run_node,
     stamp_seconds,
+    stream_qos,
 )
-from ebike_abs_plant.plant_node import STREAM_DEPTH, stream_qos
 from ebike_abs_plant.scenario import load_simulation_settings
 from ebike_abs_plant.wheel_speed_sensor import (
     MODES,
@@ -195,20 +192,7 @@ class WheelSpeedSensorNode(Node):
 
 def main(args: list[str] | None = None) -> int:
     """Run the wheel_speed_sensor node; returns its exit code (2 on bad input)."""
-    rclpy.init(args=args)
-    try:
-        node = WheelSpeedSensorNode()
-        executor = make_executor()
-    except ConfigError as error:
-        return report_startup_error(NODE_NAME, error)
-    try:
-        spin(node, executor)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
-    return node.exit_code
+    return run_node(WheelSpeedSensorNode, NODE_NAME, args)
 
 
 if __name__ == '__main__':

@@ -340,7 +340,7 @@ def analyse(
         traces[run.name] = trace
     warnings = {
         name: f'the bag lacks {count} of the {outcomes[name].trace["step"].size} plant states '
-        '(the recorder fell behind the best-effort stream); positions are exact at the states it '
+        '(the recorder lost them); positions are exact at the states it '
         'has, so distances interpolate over the gaps'
         for name, count in lost.items()
         if count

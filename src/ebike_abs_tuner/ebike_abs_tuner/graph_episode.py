@@ -58,6 +58,7 @@ from std_srvs.srv import Trigger
 
 from ebike_abs_msgs.msg import PlantState, ValveCommand
 from ebike_abs_plant.config import ConfigError, config_path
+from ebike_abs_plant.node_params import STREAM_DEPTH
 from ebike_abs_plant.scenario import Scenario
 from ebike_abs_tuner.kpis import APPLY, DEFAULT_WINDOW_S, compute_kpis
 
@@ -102,8 +103,8 @@ RECORDER_CLOSE_TIMEOUT_S = 15.0  # the recorder closes its bag on SIGINT
 POLL_PERIOD_S = 0.1  # wall-clock period of process checks while spinning
 SPIN_STEP_S = 0.05
 FEEDBACK_PERIOD_S = 0.1  # at most this often (wall clock), plus the final state
-STATE_QUEUE_DEPTH = 1000  # plant/state: room for an observer that falls behind
-COMMAND_QUEUE_DEPTH = 1000
+STATE_QUEUE_DEPTH = STREAM_DEPTH  # as deep as the publishers: an observer that falls behind
+COMMAND_QUEUE_DEPTH = STREAM_DEPTH  # loses nothing
 DIAGNOSTICS_QUEUE_DEPTH = 10
 # keys of the recorder's status per topic: '<topic> publishers' (matched), '<topic> messages'
 RECORDER_PUBLISHERS_SUFFIX = ' publishers'
@@ -263,7 +264,7 @@ class EpisodeResult:
     total_wall_time_s : float
         Wall-clock time of the whole call, start-up and shut-down included.
     missing_states : int
-        Plant states (steps) the observer did not receive (best-effort stream).
+        Plant states (steps) the observer did not receive.
     """
 
     kpis: dict[str, float | int | bool | str | None]

@@ -279,10 +279,10 @@ def test_the_valve_actuator_applies_the_timeout_command(cbm_peer, ros_context, r
         applied = next(s for s in states if s.step == 6)
         assert applied.command == ValveCommand.APPLY
         assert applied.hold_valve_open and not applied.release_valve_open
-        assert actuator.repeat_count == 0 and actuator.stale_count == 0
+        assert actuator.answers.repeat_count == 0 and actuator.answers.stale_count == 0
         # the sample of that step arrives late: answered APPLY too, a retransmission to the valves
         assert peer.send(6, 0.5, omega[6]).command == ValveCommand.APPLY
-        assert spin_until(ros_executor, lambda: actuator.repeat_count == 1, 5.0)
+        assert spin_until(ros_executor, lambda: actuator.answers.repeat_count == 1, 5.0)
         assert all(s.command == ValveCommand.APPLY for s in states if s.step == 6)
     finally:
         ros_executor.remove_node(actuator)

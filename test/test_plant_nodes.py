@@ -413,10 +413,10 @@ def test_sensor_is_idempotent_and_resets(ros_context, ros_executor, make_node, a
     assert replies[-1].wheel_speed_radps == pytest.approx(speed, rel=1e-3)
 
     # a re-sent step (here with other content) gets the previous answer, state untouched
-    repeats = sensor.repeat_count
+    repeats = sensor.answers.repeat_count
     again = peer.send(39, 99.0, 123.0)
     assert_messages_equal(replies[-1], again)
-    assert sensor.repeat_count > repeats
+    assert sensor.answers.repeat_count > repeats
     following = peer.send(40, speed, speed * 40 * PERIOD_S)
 
     params = sensor.sensor.as_array(0)
@@ -426,14 +426,14 @@ def test_sensor_is_idempotent_and_resets(ros_context, ros_executor, make_node, a
     assert following.wheel_speed_radps == expected[0] and following.valid == expected[1]
 
     # a stale step is dropped
-    stale_before = sensor.stale_count
+    stale_before = sensor.answers.stale_count
     peer.states.publish(PlantState(step=7))
-    assert spin_until(ros_executor, lambda: sensor.stale_count > stale_before, TIMEOUT_S)
+    assert spin_until(ros_executor, lambda: sensor.answers.stale_count > stale_before, TIMEOUT_S)
 
     # step 0 again: a new episode, a fresh sensor (a tone wheel needs two edges again)
-    resets = sensor.reset_count
+    resets = sensor.answers.reset_count
     fresh = peer.send(0, speed, 0.0)
-    assert sensor.reset_count == resets + 1
+    assert sensor.answers.reset_count == resets + 1
     assert not fresh.valid and fresh.edge_count == 0
 
 
@@ -525,7 +525,7 @@ def test_actuator_is_idempotent_and_resets(ros_context, ros_executor, make_node,
     # a re-sent step (here with another command) gets the previous answer, valves untouched
     again = peer.send(9, vt.COMMAND_APPLY)
     assert_messages_equal(last, again)
-    assert actuator.repeat_count >= 1
+    assert actuator.answers.repeat_count >= 1
     following = peer.send(10, vt.COMMAND_APPLY)
     state = vt.initial_valve_state(1)
     params = vt.load_valve_params().as_array()
@@ -543,7 +543,7 @@ def test_actuator_is_idempotent_and_resets(ros_context, ros_executor, make_node,
     fresh = peer.send(0, vt.COMMAND_APPLY)
     assert fresh.hold_valve_open and not fresh.release_valve_open
     assert fresh.switch_count == 0 and fresh.refused_switch_count == 0
-    assert actuator.reset_count == 2
+    assert actuator.answers.reset_count == 2
 
 
 def test_plant_node_state_matches_the_core(ros_context, ros_executor, make_node, add_node):

@@ -278,6 +278,65 @@ def classify_step(step: int, last_step: int | None) -> StepKind:
     return StepKind.NEW
 
 
+class LockstepAnswers:
+    """One answer per step of a lock-step stream, as the sensor and actuator nodes give.
+
+    :meth:`admit` sorts an incoming step (:func:`classify_step`): a retransmission of the step
+    just answered is answered again with the same message and touches nothing; an older step is
+    dropped; the first sample or step 0 again (a new episode) calls ``on_reset`` first.
+    :meth:`answer` publishes the answer of a step and remembers it.
+    """
+
+    def __init__(self, publisher: Any, on_reset: Callable[[], None]) -> None:
+        self._publisher = publisher
+        self._on_reset = on_reset
+        self.last_step: int | None = None
+        self.last_message: Any = None
+        self.repeat_count = 0
+        self.reset_count = 0
+        self.stale_count = 0
+
+    def admit(self, step: int) -> bool:
+        """Whether ``step`` is to be processed (and answered with :meth:`answer`)."""
+        kind = classify_step(step, self.last_step)
+        if kind == StepKind.REPEAT:
+            self.repeat_count += 1
+            self._publisher.publish(self.last_message)
+            return False
+        if kind == StepKind.STALE:
+            self.stale_count += 1
+            return False
+        if kind == StepKind.RESET:
+            self.reset_count += 1
+            self._on_reset()
+        return True
+
+    def answer(self, step: int, message: Any) -> None:
+        """Publish ``message`` as the answer of ``step``."""
+        self.last_step = step
+        self.last_message = message
+        self._publisher.publish(message)
+
+
+def build_changed(
+    node: Node,
+    specs: Mapping[str, ParameterSpec],
+    build: Callable[[dict[str, ParameterValue]], Any],
+    parameters: list[Parameter],
+) -> tuple[SetParametersResult, Any]:
+    """On-set check of a node whose settings take effect at its next reset.
+
+    Returns the callback's result and, when accepted, the settings ``build`` made of the current
+    values with ``parameters`` applied (None when refused, with the reason).
+    """
+    current = {name: node.get_parameter(name).value for name in specs}
+    try:
+        built = build({**current, **changed_values(parameters, specs)})
+    except ConfigError as error:
+        return refuse(str(error)), None
+    return accept(), built
+
+
 def stamp_seconds(stamp: Time) -> float:
     """A ``builtin_interfaces/Time`` in seconds."""
     return stamp.sec + stamp.nanosec * 1e-9

@@ -28,16 +28,13 @@ from std_msgs.msg import Header
 
 from ebike_abs_msgs.msg import ValveCommand, ValveState
 from ebike_abs_plant import valve_timing as vt
-from ebike_abs_plant.config import ConfigError, from_mapping
+from ebike_abs_plant.config import from_mapping
 from ebike_abs_plant.node_params import (
+    LockstepAnswers,
     ParameterValue,
-    StepKind,
-    accept,
-    changed_values,
-    classify_step,
+    build_changed,
     dataclass_specs,
     declare_parameters,
-    refuse,
     run_node,
     seconds_stamp,
     stamp_seconds,
@@ -80,17 +77,13 @@ class ValveActuatorNode(Node):
         self._valve_array = self._build(declare_parameters(self, specs))
         self._pending: np.ndarray | None = None
         self._state = vt.initial_valve_state(1)
-        self._last_step: int | None = None
-        self._last_message: ValveState | None = None
-        self.repeat_count = 0
-        self.reset_count = 0
-        self.stale_count = 0
         self.invalid_command_count = 0
         # compile the kernel now, not on the first command of the handshake
         vt.update_valves(0, vt.initial_valve_state(1), vt.COMMAND_APPLY, 0.0, self._valve_array)
 
         # reliable and deep (stream_qos): no state lost to a recorder that falls behind
-        self._publisher = self.create_publisher(ValveState, 'abs/valve_state', stream_qos(True))
+        publisher = self.create_publisher(ValveState, 'abs/valve_state', stream_qos(True))
+        self.answers = LockstepAnswers(publisher, self._reset)
         self.create_subscription(ValveCommand, 'abs/valve_command', self._on_command, 10)
         self.add_on_set_parameters_callback(self._check_parameters)
 
@@ -99,24 +92,14 @@ class ValveActuatorNode(Node):
         return from_mapping(vt.ValveParams, valve_values, f'{NODE_NAME} parameters').as_array()
 
     def _check_parameters(self, parameters: list[Parameter]) -> SetParametersResult:
-        current = {name: self.get_parameter(name).value for name in self._specs}
-        try:
-            self._pending = self._build({**current, **changed_values(parameters, self._specs)})
-        except ConfigError as error:
-            return refuse(str(error))
-        return accept()
+        result, built = build_changed(self, self._specs, self._build, parameters)
+        if result.successful:
+            self._pending = built
+        return result
 
     def _on_command(self, command: ValveCommand) -> None:
-        kind = classify_step(command.step, self._last_step)
-        if kind == StepKind.REPEAT:
-            self.repeat_count += 1
-            self._publisher.publish(self._last_message)
+        if not self.answers.admit(command.step):
             return
-        if kind == StepKind.STALE:
-            self.stale_count += 1
-            return
-        if kind == StepKind.RESET:
-            self._reset()
         code = command.command
         if code not in COMMANDS:
             self.invalid_command_count += 1
@@ -130,7 +113,7 @@ class ValveActuatorNode(Node):
             0, self._state, code, stamp_seconds(command.header.stamp), self._valve_array
         )
         row = self._state[0]
-        self._last_message = ValveState(
+        message = ValveState(
             header=Header(stamp=command.header.stamp, frame_id=command.header.frame_id),
             step=command.step,
             command=code,
@@ -141,15 +124,13 @@ class ValveActuatorNode(Node):
             switch_count=int(row[vt.V_SWITCH_COUNT]),
             refused_switch_count=int(row[vt.V_REFUSED_COUNT]),
         )
-        self._last_step = command.step
-        self._publisher.publish(self._last_message)
+        self.answers.answer(command.step, message)
 
     def _reset(self) -> None:
         if self._pending is not None:
             self._valve_array = self._pending
             self._pending = None
         self._state = vt.initial_valve_state(1)
-        self.reset_count += 1
 
 
 def main(args: list[str] | None = None) -> int:

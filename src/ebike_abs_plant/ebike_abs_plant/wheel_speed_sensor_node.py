@@ -35,16 +35,14 @@ from rclpy.qos import qos_profile_sensor_data
 from std_msgs.msg import Header
 
 from ebike_abs_msgs.msg import PlantState, WheelSpeed
-from ebike_abs_plant.config import ConfigError, from_mapping
+from ebike_abs_plant.config import from_mapping
 from ebike_abs_plant.node_params import (
     SEED_MAX,
     STREAM_DEPTH,
+    LockstepAnswers,
     ParameterSpec,
     ParameterValue,
-    StepKind,
-    accept,
-    changed_values,
-    classify_step,
+    build_changed,
     dataclass_specs,
     declare_parameters,
     refuse,
@@ -116,16 +114,12 @@ class WheelSpeedSensorNode(Node):
         self._sensor, self._sensor_array = self._build(declare_parameters(self, specs))
         self._pending: tuple[SensorParams, np.ndarray] | None = None
         self._state = initial_sensor_state(1)
-        self._last_step: int | None = None
-        self._last_message: WheelSpeed | None = None
-        self.repeat_count = 0
-        self.reset_count = 0
-        self.stale_count = 0
         # compile the kernel now, not on the first sample of the handshake
         sample_sensor(0, initial_sensor_state(1), 0.0, 0.0, 0.0, self._sensor_array)
 
         reliable = self.get_parameter(RELIABLE_STREAMS).value
-        self._publisher = self.create_publisher(WheelSpeed, 'wheel/speed', stream_qos(reliable))
+        publisher = self.create_publisher(WheelSpeed, 'wheel/speed', stream_qos(reliable))
+        self.answers = LockstepAnswers(publisher, self._reset)
         self.create_subscription(PlantState, 'plant/state', self._on_state, qos_profile_sensor_data)
         self.add_on_set_parameters_callback(self._check_parameters)
 
@@ -144,24 +138,14 @@ class WheelSpeedSensorNode(Node):
             return refuse(
                 f'{RELIABLE_STREAMS} is read-only: the QoS of wheel/speed is fixed at start'
             )
-        current = {name: self.get_parameter(name).value for name in self._specs}
-        try:
-            self._pending = self._build({**current, **changed_values(parameters, self._specs)})
-        except ConfigError as error:
-            return refuse(str(error))
-        return accept()
+        result, built = build_changed(self, self._specs, self._build, parameters)
+        if result.successful:
+            self._pending = built
+        return result
 
     def _on_state(self, state: PlantState) -> None:
-        kind = classify_step(state.step, self._last_step)
-        if kind == StepKind.REPEAT:
-            self.repeat_count += 1
-            self._publisher.publish(self._last_message)
+        if not self.answers.admit(state.step):
             return
-        if kind == StepKind.STALE:
-            self.stale_count += 1
-            return
-        if kind == StepKind.RESET:
-            self._reset()
         speed_radps, valid = sample_sensor(
             0,
             self._state,
@@ -171,7 +155,7 @@ class WheelSpeedSensorNode(Node):
             self._sensor_array,
         )
         tone_wheel = self._sensor.mode == 'tone_wheel'
-        self._last_message = WheelSpeed(
+        message = WheelSpeed(
             header=Header(stamp=state.header.stamp, frame_id=state.header.frame_id),
             step=state.step,
             wheel_speed_radps=float(speed_radps),
@@ -179,15 +163,13 @@ class WheelSpeedSensorNode(Node):
             teeth_per_revolution=self._sensor.teeth_per_revolution if tone_wheel else 0,
             **sensor_fields(self._state[0]),
         )
-        self._last_step = state.step
-        self._publisher.publish(self._last_message)
+        self.answers.answer(state.step, message)
 
     def _reset(self) -> None:
         if self._pending is not None:
             self._sensor, self._sensor_array = self._pending
             self._pending = None
         self._state = initial_sensor_state(1)
-        self.reset_count += 1
 
 
 def main(args: list[str] | None = None) -> int:

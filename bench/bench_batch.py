@@ -22,10 +22,11 @@ from ebike_abs_controller.controller import (
     initial_controller_state,
     load_controller_settings,
 )
+from ebike_abs_controller.wheel_sample import empty_samples
 from ebike_abs_plant import bike_dynamics as bd
 from ebike_abs_plant.scenario import lever_pressure_at
 from ebike_abs_plant.valve_timing import initial_valve_state, update_valves
-from ebike_abs_plant.wheel_speed_sensor import initial_sensor_state, sample_sensor
+from ebike_abs_plant.wheel_speed_sensor import fill_sample, initial_sensor_state, sample_sensor
 from ebike_abs_tuner.batch_runner import BatchRunner, _run_episode
 from ebike_abs_tuner.tuning import load_tuning_config, tune_surface
 
@@ -72,6 +73,8 @@ def python_loop(runner: BatchRunner, scenario, controller) -> float:
         state,
         outputs,
         initial_sensor_state(1),
+        empty_samples(1),
+        empty_samples(1),
         initial_controller_state(1),
         initial_valve_state(1),
         tyres,
@@ -117,6 +120,7 @@ def solve_ivp_episode(runner: BatchRunner, scenario, controller) -> float:
     )
     sensor_state, valve_state = initial_sensor_state(1), initial_valve_state(1)
     control_state = initial_controller_state(1)
+    front, rear = empty_samples(1), empty_samples(1)
     sensor_params, control_params = model.sensor.as_array(seed=scenario.seed), controller.as_array()
     valve_params = model.valves.as_array()
     derivative = np.empty(bd.STATE_COUNT)
@@ -124,7 +128,8 @@ def solve_ivp_episode(runner: BatchRunner, scenario, controller) -> float:
         t = k * period
         row = state[0]
         measured, valid = sample_sensor(0, sensor_state, row[2], row[9], t, sensor_params)
-        command = controller_step(0, control_state, t, measured, valid, row[7], control_params)
+        fill_sample(front[0], sensor_state[0], measured, valid, sensor_params)
+        command = controller_step(0, control_state, t, front[0], rear[0], row[7], control_params)
         hold, release = update_valves(0, valve_state, command, t, valve_params)
         lever = lever_pressure_at(t, scenario.lever_pressure_bar, scenario.lever_rise_time_s)
 

@@ -27,7 +27,8 @@ from ebike_abs_controller.controller import (
     initial_controller_state,
     load_controller_settings,
 )
-from ebike_abs_plant.jit import njit
+from ebike_abs_controller.jit import njit
+from ebike_abs_controller.wheel_sample import WHEEL_SAMPLE_DTYPE, empty_samples, wheel_sample
 
 PERIOD_S = 1e-3
 SAMPLES = 2000
@@ -43,11 +44,11 @@ def wheel_trace(samples: int, phase_rad: float = 0.0) -> np.ndarray:
 
 
 @njit
-def batch_loop(times, omega, slips, params, state):
+def batch_loop(times, front, rear, slips, params, state):
     """The batch runner's pattern: samples outer, episodes inner, one jitted loop."""
     for k in range(times.size):
-        for i in range(omega.shape[0]):
-            controller_step(i, state, times[k], omega[i, k], True, slips[k], params)
+        for i in range(front.shape[0]):
+            controller_step(i, state, times[k], front[i, k], rear[i], slips[k], params)
 
 
 def best_of(repeats: int, function) -> float:
@@ -68,12 +69,12 @@ def bench_single() -> None:
     print(f'controller_step, N = 1, called from Python ({SAMPLES} samples, best of {REPEATS}):')
     for kind in ('none', 'cbm', 'bangbang', 'oracle'):
         controller = Controller(load_controller_settings(surface='wet').controller_params(kind))
-        controller.step(0.0, 0.0, False)  # compile
+        controller.step(0.0, wheel_sample(0.0, valid=False))  # compile
 
         def run(controller=controller):
             controller.reset()
             for t, w, s in zip(times, omega, slips, strict=True):
-                controller.step(t, w, True, s)
+                controller.step(t, wheel_sample(w), true_slip=s)
 
         per_sample_us = best_of(REPEATS, run) / SAMPLES * 1e6
         print(
@@ -87,6 +88,9 @@ def bench_batch() -> None:
     times = np.arange(SAMPLES) * PERIOD_S
     omega = np.array([wheel_trace(SAMPLES, phase) for phase in np.linspace(0, 6, EPISODES)])
     slips = np.full(SAMPLES, -0.05)
+    front = np.zeros(omega.shape, dtype=WHEEL_SAMPLE_DTYPE)
+    front['speed_radps'], front['valid'], front['present'] = omega, True, True
+    rear = empty_samples(EPISODES)
     base = load_controller_settings(surface='wet').controller_params('cbm')
     print(
         f'controller_step inside one jitted loop over N = {EPISODES} episodes '
@@ -95,11 +99,11 @@ def bench_batch() -> None:
     for window in (5, 21):
         params = dataclasses.replace(base, estimator=EstimatorParams(window)).as_array()
         state = initial_controller_state(EPISODES)
-        batch_loop(times[:2], omega[:, :2], slips[:2], params, state)  # compile
+        batch_loop(times[:2], front[:, :2], rear, slips[:2], params, state)  # compile
 
         def run(params=params, state=state):
             state[:] = initial_controller_state(EPISODES)
-            batch_loop(times, omega, slips, params, state)
+            batch_loop(times, front, rear, slips, params, state)
 
         total_s = best_of(REPEATS, run)
         per_sample_ns = total_s / (SAMPLES * EPISODES) * 1e9

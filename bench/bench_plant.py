@@ -28,14 +28,16 @@ from rclpy.context import Context
 from rclpy.node import Node
 from rclpy.qos import qos_profile_sensor_data
 
+from ebike_abs_controller.bike_parameters import load_bike_params
+from ebike_abs_controller.commands import (
+    COMMAND_APPLY,
+)
+from ebike_abs_controller.node_params import EXECUTOR_ENV, make_executor, stamp_seconds
+from ebike_abs_controller.tyre import SURFACES, load_tyre_table
 from ebike_abs_msgs.msg import PlantState, ValveCommand, WheelSpeed
 from ebike_abs_plant import bike_dynamics as bd
-from ebike_abs_plant.node_params import EXECUTOR_ENV, make_executor, stamp_seconds
-from ebike_abs_plant.parameters import load_bike_params
 from ebike_abs_plant.road import generate_profile, load_road_config
 from ebike_abs_plant.scenario import KMH_PER_MPS, lever_pressure_at, load_simulation_settings
-from ebike_abs_plant.tyre import SURFACES, load_tyre_table
-from ebike_abs_plant.valve_timing import COMMAND_APPLY
 
 os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
 

@@ -16,7 +16,7 @@ from ebike_abs_controller.acceleration_estimator import (
     estimator_update,
     initial_estimator_state,
 )
-from ebike_abs_plant.config import ConfigError
+from ebike_abs_controller.config import ConfigError
 from ebike_abs_plant.wheel_speed_sensor import SensorParams, initial_sensor_state, sample_sensor
 
 PERIOD_S = 1e-3

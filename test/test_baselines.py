@@ -11,11 +11,19 @@ from ebike_abs_controller.baselines import (
     bangbang_command,
     oracle_command,
 )
-from ebike_abs_controller.cbm import PHASE_APPLY, PHASE_HOLD, PHASE_PASSIVE, PHASE_RELEASE
+from ebike_abs_controller.commands import (
+    COMMAND_APPLY,
+    COMMAND_HOLD,
+    COMMAND_RELEASE,
+    PHASE_APPLY,
+    PHASE_HOLD,
+    PHASE_PASSIVE,
+    PHASE_RELEASE,
+)
+from ebike_abs_controller.config import ConfigError
 from ebike_abs_controller.controller import Controller, load_controller_settings
-from ebike_abs_plant.config import ConfigError
-from ebike_abs_plant.tyre import TyreCoefficients, friction_coefficient, load_tyre_table
-from ebike_abs_plant.valve_timing import COMMAND_APPLY, COMMAND_HOLD, COMMAND_RELEASE
+from ebike_abs_controller.tyre import TyreCoefficients, friction_coefficient, load_tyre_table
+from ebike_abs_controller.wheel_sample import wheel_sample
 
 PARAMS = BaselineParams(reference_slip=-0.1, peak_slip=-0.12, oracle_band=0.01).as_array()
 
@@ -75,7 +83,7 @@ def test_oracle_target_is_the_magic_formula_peak_of_each_surface():
 def test_none_kind_always_applies_and_is_passive():
     ctrl = Controller(load_controller_settings(surface='wet').controller_params('none'))
     for k in range(50):
-        assert ctrl.step(k * 1e-3, 20.0 - k, True, -0.9) == COMMAND_APPLY
+        assert ctrl.step(k * 1e-3, wheel_sample(20.0 - k), true_slip=-0.9) == COMMAND_APPLY
         assert ctrl.phase == PHASE_PASSIVE
     assert ctrl.release_count == 0
 
@@ -83,7 +91,9 @@ def test_none_kind_always_applies_and_is_passive():
 def test_dispatch_runs_the_baselines_on_the_true_slip():
     slips = [-0.02, -0.05, -0.15, -0.2, -0.11, -0.05, -0.3, math.nan]
     bangbang = Controller(load_controller_settings(surface='wet').controller_params('bangbang'))
-    commands = [bangbang.step(k * 1e-3, 19.0, True, s) for k, s in enumerate(slips)]
+    commands = [
+        bangbang.step(k * 1e-3, wheel_sample(19.0), true_slip=s) for k, s in enumerate(slips)
+    ]
     r, a = COMMAND_RELEASE, COMMAND_APPLY
     assert commands == [a, a, r, r, r, a, r, a]
     assert bangbang.release_count == 2
@@ -93,7 +103,7 @@ def test_dispatch_runs_the_baselines_on_the_true_slip():
     assert peak == pytest.approx(-0.1175, abs=1e-4)
     phases = []
     for k, slip in enumerate([-0.05, peak, peak - 0.05, peak + 0.005, -0.02]):
-        oracle.step(k * 1e-3, 19.0, True, slip)
+        oracle.step(k * 1e-3, wheel_sample(19.0), true_slip=slip)
         phases.append(oracle.phase)
     assert phases == [PHASE_APPLY, PHASE_HOLD, PHASE_RELEASE, PHASE_HOLD, PHASE_APPLY]
     assert oracle.release_count == 1

@@ -6,9 +6,9 @@ import math
 import numpy as np
 import pytest
 
+from ebike_abs_controller.config import ConfigError
 from ebike_abs_controller.controller import load_controller_settings
 from ebike_abs_controller.gain_table import load_gain_table
-from ebike_abs_plant.config import ConfigError
 from ebike_abs_tuner.batch_runner import TRACE_CHANNELS, BatchRunner
 
 

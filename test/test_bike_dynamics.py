@@ -14,9 +14,14 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
+from ebike_abs_controller.bike_parameters import BikeParams, load_bike_params
+from ebike_abs_controller.commands import (
+    COMMAND_APPLY,
+    COMMAND_RELEASE,
+)
+from ebike_abs_controller.tyre import SURFACES, TyreCoefficients, load_tyre_table
 from ebike_abs_plant import bike_dynamics as bd
 from ebike_abs_plant import valve_timing as vt
-from ebike_abs_plant.parameters import BikeParams, load_bike_params
 from ebike_abs_plant.road import RoadSettings, generate_profile, load_road_config
 from ebike_abs_plant.scenario import (
     KMH_PER_MPS,
@@ -24,7 +29,6 @@ from ebike_abs_plant.scenario import (
     lever_pressure_at,
     load_simulation_settings,
 )
-from ebike_abs_plant.tyre import SURFACES, TyreCoefficients, load_tyre_table
 
 # a valve command pattern: (control period k, state row k) -> ValveCommand code
 Pattern = Callable[[int, np.ndarray], int]
@@ -117,7 +121,7 @@ def brake(
     while k < max_steps:
         time_s = k * period
         rows.append(sample(time_s))
-        command = vt.COMMAND_APPLY if pattern is None else pattern(k, row)
+        command = COMMAND_APPLY if pattern is None else pattern(k, row)
         commands.append(command)
         hold, release = vt.update_valves(0, valves, command, time_s, models.valves)
         lever = lever_pressure_at(time_s, lever_pressure_bar, lever_rise_time_s)
@@ -161,14 +165,14 @@ def near_peak_pattern(models: Models, surface: str) -> Pattern:
     """Release below 0.6x the peak slip, apply above 0.3x (hold in between): keeps the wheel
     near the friction peak within the valves' own timing limits."""
     peak_slip = models.tyres[surface].peak()[0]
-    memory = {'command': vt.COMMAND_APPLY}
+    memory = {'command': COMMAND_APPLY}
 
     def pattern(step: int, row: np.ndarray) -> int:
         slip = row[bd.S_RELAXED_SLIP]
         if slip < 0.6 * peak_slip:
-            memory['command'] = vt.COMMAND_RELEASE
+            memory['command'] = COMMAND_RELEASE
         elif slip > 0.3 * peak_slip:
-            memory['command'] = vt.COMMAND_APPLY
+            memory['command'] = COMMAND_APPLY
         return memory['command']
 
     return pattern
@@ -278,7 +282,7 @@ def test_step_halving_converges_near_the_peak(models, surface):
         pattern=near_peak_pattern(models, surface),
         **near_peak_conditions(surface),
     )
-    assert vt.COMMAND_RELEASE in recorded.commands
+    assert COMMAND_RELEASE in recorded.commands
     runs = [
         brake(
             models,
@@ -305,7 +309,7 @@ def test_near_peak_pattern_keeps_the_wheel_turning(models, surface):
         **near_peak_conditions(surface),
     )
     assert run.stopped and run.min_slip > -0.5
-    assert run.commands.count(vt.COMMAND_RELEASE) > 0
+    assert run.commands.count(COMMAND_RELEASE) > 0
 
 
 @pytest.mark.parametrize('surface', SURFACES)

@@ -14,14 +14,20 @@ from ebike_abs_controller.cbm import (
     B_REFERENCE_SPEED_MPS,
     B_REFERENCE_TIME_S,
     B_RELEASE_COUNT,
-    PHASE_APPLY,
-    PHASE_HOLD,
-    PHASE_PASSIVE,
-    PHASE_RELEASE,
     CbmParams,
     cbm_update,
     initial_cbm_state,
 )
+from ebike_abs_controller.commands import (
+    COMMAND_APPLY,
+    COMMAND_HOLD,
+    COMMAND_RELEASE,
+    PHASE_APPLY,
+    PHASE_HOLD,
+    PHASE_PASSIVE,
+    PHASE_RELEASE,
+)
+from ebike_abs_controller.config import ConfigError
 from ebike_abs_controller.controller import (
     CONTROLLER_PARAM_COUNT,
     CP_CBM,
@@ -43,9 +49,8 @@ from ebike_abs_controller.gain_table import (
     load_gain_table,
     save_gain_table,
 )
-from ebike_abs_plant.config import ConfigError
-from ebike_abs_plant.jit import njit
-from ebike_abs_plant.valve_timing import COMMAND_APPLY, COMMAND_HOLD, COMMAND_RELEASE
+from ebike_abs_controller.jit import njit
+from ebike_abs_controller.wheel_sample import WHEEL_SAMPLE_DTYPE, empty_samples, wheel_sample
 
 PERIOD_S = 1e-3
 RADIUS_M = 0.3517
@@ -118,7 +123,7 @@ def reference_estimates(times, omega):
 def run(ctrl, times, omega):
     commands, phases = [], []
     for t, w in zip(times, omega, strict=True):
-        commands.append(ctrl.step(t, w))
+        commands.append(ctrl.step(t, wheel_sample(w)))
         phases.append(ctrl.phase)
     return np.array(commands), np.array(phases)
 
@@ -333,7 +338,7 @@ def test_a_wheel_locking_at_20_kmh_keeps_the_cbm_active_and_released():
     ctrl = controller(release_delay_s=0.2)  # ice-like: P1 with R2 (0.2 s) or R3
     commands, phases, references = [], [], []
     for t, w in zip(times, omega, strict=True):
-        commands.append(ctrl.step(t, w))
+        commands.append(ctrl.step(t, wheel_sample(w)))
         phases.append(ctrl.phase)
         references.append(ctrl.reference_speed_mps)
     commands, phases, references = np.array(commands), np.array(phases), np.array(references)
@@ -366,7 +371,7 @@ def test_a_bike_slowing_at_5_mps2_goes_passive_below_the_minimum_speed():
     ctrl = controller()
     phases, references, speeds = [], [], []
     for t, w in zip(times, omega, strict=True):
-        assert ctrl.step(t, w) == COMMAND_APPLY  # 5 m/s^2 < k1: never a release
+        assert ctrl.step(t, wheel_sample(w)) == COMMAND_APPLY  # 5 m/s^2 < k1: never a release
         phases.append(ctrl.phase)
         references.append(ctrl.reference_speed_mps)
         speeds.append(ctrl.omega_hat_radps * RADIUS_M)
@@ -415,11 +420,13 @@ def test_cbm_params_validation_names_the_bad_value():
 
 
 @njit
-def batch_loop(times, omega, params, state, commands):
+def batch_loop(times, front, rear, params, state, commands):
     """The batch runner's pattern: one jitted loop over N episodes calling controller_step."""
     for k in range(times.size):
-        for i in range(omega.shape[0]):
-            commands[i, k] = controller_step(i, state, times[k], omega[i, k], True, np.nan, params)
+        for i in range(front.shape[0]):
+            commands[i, k] = controller_step(
+                i, state, times[k], front[i, k], rear[i], np.nan, params
+            )
 
 
 def test_jitted_batch_loop_matches_the_single_episode_class():
@@ -433,7 +440,9 @@ def test_jitted_batch_loop_matches_the_single_episode_class():
     expected = np.array([run(Controller(params), times, w)[0] for w in omega])
     state = initial_controller_state(omega.shape[0])
     commands = np.zeros(omega.shape, dtype=np.int64)
-    batch_loop(times, omega, vector, state, commands)
+    front = np.zeros(omega.shape, dtype=WHEEL_SAMPLE_DTYPE)
+    front['speed_radps'], front['valid'], front['present'] = omega, True, True
+    batch_loop(times, front, empty_samples(omega.shape[0]), vector, state, commands)
     np.testing.assert_array_equal(commands, expected)
     np.testing.assert_array_equal(state[:, K_COMMAND], commands[:, -1])
     assert state[:, K_RELEASE_COUNT].max() > 0 and state[:, K_RELEASE_COUNT].min() == 0

@@ -14,14 +14,19 @@ from rclpy.parameter import Parameter
 from rclpy.qos import qos_profile_sensor_data
 from rosgraph_msgs.msg import Clock
 
-from ebike_abs_controller.cbm import (
+from ebike_abs_controller.bike_parameters import load_bike_params
+from ebike_abs_controller.cbm_node import CbmNode, main
+from ebike_abs_controller.commands import (
+    COMMAND_APPLY,
+    COMMAND_HOLD,
+    COMMAND_RELEASE,
     PHASE_APPLY,
     PHASE_FAULT,
     PHASE_HOLD,
     PHASE_PASSIVE,
     PHASE_RELEASE,
 )
-from ebike_abs_controller.cbm_node import CbmNode, main
+from ebike_abs_controller.config import CONFIG_DIR_ENV, ConfigError
 from ebike_abs_controller.controller import (
     CONTROLLER_PARAMS_FILE,
     NODE_SETTINGS,
@@ -37,13 +42,11 @@ from ebike_abs_controller.fault_monitor import (
     FAULT_SENSOR_TIMEOUT,
 )
 from ebike_abs_controller.gain_table import load_gain_table
+from ebike_abs_controller.node_params import seconds_stamp
 from ebike_abs_controller.reference_controller_node import ReferenceControllerNode
+from ebike_abs_controller.wheel_sample import wheel_sample
 from ebike_abs_msgs.msg import AbsStatus, PlantState, ValveCommand, ValveState, WheelSpeed
-from ebike_abs_plant.config import CONFIG_DIR_ENV, ConfigError
-from ebike_abs_plant.node_params import seconds_stamp
-from ebike_abs_plant.parameters import load_bike_params
 from ebike_abs_plant.valve_actuator_node import ValveActuatorNode
-from ebike_abs_plant.valve_timing import COMMAND_APPLY, COMMAND_HOLD, COMMAND_RELEASE
 from ros_helpers import private_context, spin_until, wait_for_match
 
 PERIOD_S = 1e-3
@@ -152,7 +155,7 @@ def test_every_sample_is_answered_like_the_core_controller(cbm_peer):
     decel_mps2 = load_gain_table()['snow'].k1_mps2 + 5.0  # beyond P1's threshold
     omega = decelerating_trace(120, decel_mps2=decel_mps2)  # past one R2 delay
     core = Controller(load_controller_settings(surface='snow').controller_params('cbm'))
-    expected = [core.step(k * PERIOD_S, w) for k, w in enumerate(omega)]
+    expected = [core.step(k * PERIOD_S, wheel_sample(w)) for k, w in enumerate(omega)]
     got = [peer.send(k, k * PERIOD_S, w).command for k, w in enumerate(omega)]
     assert got == expected
     assert ValveCommand.RELEASE in got and got[0] == ValveCommand.APPLY

@@ -4,6 +4,7 @@ import math
 
 import pytest
 
+from ebike_abs_controller.config import ConfigError
 from ebike_abs_controller.fault_monitor import (
     FAULT_INVALID_SAMPLE,
     FAULT_NONE,
@@ -12,7 +13,6 @@ from ebike_abs_controller.fault_monitor import (
     FaultMonitor,
     FaultSettings,
 )
-from ebike_abs_plant.config import ConfigError
 
 PERIOD_S = 1e-3
 

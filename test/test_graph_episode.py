@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ebike_abs_plant.config import ConfigError
+from ebike_abs_controller.config import ConfigError
 from ebike_abs_plant.scenario import load_simulation_settings
 from ebike_abs_tuner import graph_episode as ge
 from ebike_abs_tuner.bag_io import read_run_trace

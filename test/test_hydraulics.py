@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from ebike_abs_controller.bike_parameters import load_bike_params
 from ebike_abs_plant.hydraulics import caliper_pressure_step
-from ebike_abs_plant.parameters import load_bike_params
 
 STEP_S = 1e-4
 

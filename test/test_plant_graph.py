@@ -20,9 +20,11 @@ import pytest
 from rclpy.node import Node
 from rclpy.qos import qos_profile_sensor_data
 
+from ebike_abs_controller.commands import (
+    COMMAND_APPLY,
+)
 from ebike_abs_msgs.msg import PlantState, ValveCommand, WheelSpeed
 from ebike_abs_plant.plant_node import EXIT_LOCKSTEP_TIMEOUT
-from ebike_abs_plant.valve_timing import COMMAND_APPLY
 from ros_helpers import spin_until
 from test_bike_dynamics import brake, load_models
 

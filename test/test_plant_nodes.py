@@ -29,11 +29,12 @@ from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Float64
 from std_srvs.srv import Trigger
 
-from ebike_abs_msgs.msg import PlantState, ValveCommand, ValveState, WheelSpeed
-from ebike_abs_plant import bike_dynamics as bd
-from ebike_abs_plant import valve_timing as vt
-from ebike_abs_plant.config import ConfigError
-from ebike_abs_plant.node_params import (
+from ebike_abs_controller.commands import (
+    COMMAND_APPLY,
+    COMMAND_RELEASE,
+)
+from ebike_abs_controller.config import ConfigError
+from ebike_abs_controller.node_params import (
     StepKind,
     classify_step,
     make_executor,
@@ -41,6 +42,9 @@ from ebike_abs_plant.node_params import (
     spin,
     stamp_seconds,
 )
+from ebike_abs_msgs.msg import PlantState, ValveCommand, ValveState, WheelSpeed
+from ebike_abs_plant import bike_dynamics as bd
+from ebike_abs_plant import valve_timing as vt
 from ebike_abs_plant.plant_node import (
     EXIT_LOCKSTEP_TIMEOUT,
     STREAM_DEPTH,
@@ -513,34 +517,34 @@ def test_actuator_is_idempotent_and_resets(ros_context, ros_executor, make_node,
     peer = ActuatorPeer(make_node, ros_executor)
     actuator = add_node(ValveActuatorNode(context=ros_context))
     assert wait_for_match(ros_executor, peer.commands)
-    replies = [peer.send(k, vt.COMMAND_RELEASE) for k in range(10)]
+    replies = [peer.send(k, COMMAND_RELEASE) for k in range(10)]
     assert replies[0].hold_valve_open and not replies[0].release_valve_open  # delays
     assert replies[1].release_valve_open and replies[2].hold_valve_open
     assert not replies[3].hold_valve_open
     last = replies[-1]
-    assert last.switch_count == 2 and last.command == vt.COMMAND_RELEASE
+    assert last.switch_count == 2 and last.command == COMMAND_RELEASE
     assert stamp_seconds(last.hold_valve_last_switch) == pytest.approx(0.003)
     assert stamp_seconds(last.release_valve_last_switch) == pytest.approx(0.001)
 
     # a re-sent step (here with another command) gets the previous answer, valves untouched
-    again = peer.send(9, vt.COMMAND_APPLY)
+    again = peer.send(9, COMMAND_APPLY)
     assert_messages_equal(last, again)
     assert actuator.answers.repeat_count >= 1
-    following = peer.send(10, vt.COMMAND_APPLY)
+    following = peer.send(10, COMMAND_APPLY)
     state = vt.initial_valve_state(1)
     params = vt.load_valve_params().as_array()
     for k in range(10):
-        vt.update_valves(0, state, vt.COMMAND_RELEASE, k * PERIOD_S, params)
-    hold, release = vt.update_valves(0, state, vt.COMMAND_APPLY, 10 * PERIOD_S, params)
+        vt.update_valves(0, state, COMMAND_RELEASE, k * PERIOD_S, params)
+    hold, release = vt.update_valves(0, state, COMMAND_APPLY, 10 * PERIOD_S, params)
     assert (following.hold_valve_open, following.release_valve_open) == (hold, release)
     assert following.refused_switch_count == int(state[0, vt.V_REFUSED_COUNT]) > 0
 
     # an invalid command code: logged, acted on as APPLY (de-energised)
     invalid = peer.send(11, 7)
-    assert invalid.command == vt.COMMAND_APPLY and actuator.invalid_command_count == 1
+    assert invalid.command == COMMAND_APPLY and actuator.invalid_command_count == 1
 
     # step 0 again: a new episode, fresh valves
-    fresh = peer.send(0, vt.COMMAND_APPLY)
+    fresh = peer.send(0, COMMAND_APPLY)
     assert fresh.hold_valve_open and not fresh.release_valve_open
     assert fresh.switch_count == 0 and fresh.refused_switch_count == 0
     assert actuator.answers.reset_count == 2

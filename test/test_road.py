@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.signal import periodogram, welch
 
-from ebike_abs_plant.config import ConfigError
+from ebike_abs_controller.config import ConfigError
 from ebike_abs_plant.road import (
     FLAT,
     ROAD_CLASSES,

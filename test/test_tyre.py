@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from scipy.optimize import brentq
 
-from ebike_abs_plant.config import ConfigError
-from ebike_abs_plant.tyre import (
+from ebike_abs_controller.config import ConfigError
+from ebike_abs_controller.tyre import (
     SURFACES,
     TyreCoefficients,
     friction_coefficient,

@@ -5,8 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from ebike_abs_controller.commands import (
+    COMMAND_APPLY,
+    COMMAND_HOLD,
+    COMMAND_RELEASE,
+)
+from ebike_abs_controller.config import ConfigError
 from ebike_abs_plant import valve_timing as vt
-from ebike_abs_plant.config import ConfigError
 
 PERIOD_S = 0.001
 
@@ -37,14 +42,14 @@ def test_thesis_values(params):
 
 
 def test_initial_state_is_apply(params):
-    states, row = run([vt.COMMAND_APPLY] * 5, params.as_array())
+    states, row = run([COMMAND_APPLY] * 5, params.as_array())
     assert states.tolist() == [[True, False]] * 5
     assert row[vt.V_SWITCH_COUNT] == 0 and row[vt.V_REFUSED_COUNT] == 0
 
 
 def test_release_delays(params):
     # RELEASE at 10 ms: the release valve opens 1 ms later, the hold valve closes 3 ms later
-    commands = [vt.COMMAND_APPLY] * 10 + [vt.COMMAND_RELEASE] * 30
+    commands = [COMMAND_APPLY] * 10 + [COMMAND_RELEASE] * 30
     states, row = run(commands, params.as_array())
     hold, release = states[:, 0], states[:, 1]
     assert release[10] == False and release[11] == True  # noqa: E712
@@ -55,7 +60,7 @@ def test_release_delays(params):
 
 
 def test_hold_command_closes_only_the_hold_valve(params):
-    states, _ = run([vt.COMMAND_HOLD] * 10, params.as_array())
+    states, _ = run([COMMAND_HOLD] * 10, params.as_array())
     assert states[:3, 0].all() and not states[3:, 0].any()
     assert not states[:, 1].any()
 
@@ -63,7 +68,7 @@ def test_hold_command_closes_only_the_hold_valve(params):
 def test_switching_rate_limit(params):
     # RELEASE at 0 ms (release opens at 1 ms, hold closes at 3 ms), APPLY already at 5 ms: each
     # valve may start its next change only 20 ms after it started the last one
-    commands = [vt.COMMAND_RELEASE] * 5 + [vt.COMMAND_APPLY] * 40
+    commands = [COMMAND_RELEASE] * 5 + [COMMAND_APPLY] * 40
     states, row = run(commands, params.as_array())
     hold, release = states[:, 0], states[:, 1]
     assert release[1] and release[19] and not release[20]  # closing takes 0 ms
@@ -99,7 +104,7 @@ def test_random_commands_respect_every_limit(params):
 
 def test_state_follows_the_command_when_slow(params):
     # commands 40 ms apart: every one is honoured after its delay
-    pattern = [vt.COMMAND_APPLY] * 40 + [vt.COMMAND_RELEASE] * 40 + [vt.COMMAND_HOLD] * 40
+    pattern = [COMMAND_APPLY] * 40 + [COMMAND_RELEASE] * 40 + [COMMAND_HOLD] * 40
     states, row = run(pattern * 3, params.as_array())
     assert row[vt.V_REFUSED_COUNT] == 0
     assert states[79].tolist() == [False, True]  # end of a RELEASE block

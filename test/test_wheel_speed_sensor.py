@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from ebike_abs_plant.config import ConfigError
+from ebike_abs_controller.config import ConfigError
 from ebike_abs_plant.wheel_speed_sensor import (
     initial_sensor_state,
     load_sensor_params,

@@ -12,6 +12,8 @@ package_name = 'ebike_abs_controller'
 config_files = [
     'config/' + name
     for name in (
+        'bike.yaml',
+        'tyres.yaml',
         'cbm_gains.yaml',
         'cbm_gains_thesis.yaml',
         'cbm.params.yaml',

@@ -12,8 +12,6 @@ package_name = 'ebike_abs_plant'
 config_files = [
     'config/' + name
     for name in (
-        'bike.yaml',
-        'tyres.yaml',
         'road.yaml',
         'sensor.yaml',
         'valves.yaml',

@@ -48,9 +48,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ebike_abs_controller.config import bounded
 from ebike_abs_controller.gain_table import check_fields
-from ebike_abs_plant.config import bounded
-from ebike_abs_plant.jit import njit
+from ebike_abs_controller.jit import njit
 
 MAX_WINDOW_SAMPLES = 64
 

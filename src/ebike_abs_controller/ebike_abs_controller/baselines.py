@@ -6,13 +6,13 @@
   the slip is more negative than the reference ``sigma_r`` (thesis: -0.1), APPLY otherwise.
   Through the valves, RELEASE and APPLY are the two pressure rates ``-K`` and ``+K`` of eq. 2.17.
 * **ideal peak-slip oracle**: holds the slip at the tyre's force peak ``s*`` (from the Magic
-  Formula coefficients, :meth:`ebike_abs_plant.tyre.TyreCoefficients.peak`) with a band
+  Formula coefficients, :meth:`ebike_abs_controller.tyre.TyreCoefficients.peak`) with a band
   ``b`` around it: RELEASE while ``slip < s* - b`` (past the peak, toward lock-up), APPLY while
   ``slip > s* + b``, HOLD in between. It drives the same valves (switching-rate limit, delays) as
   the CBM, so its braking distance is the physical limit of this hardware.
 
 Slip is negative when braking (eq. 2.9). A non-finite slip gives APPLY (plain rider braking), the
-fail-safe of every controller here. Commands: :mod:`ebike_abs_plant.valve_timing` constants.
+fail-safe of every controller here. Commands: :mod:`ebike_abs_controller.commands` constants.
 """
 
 from __future__ import annotations
@@ -22,11 +22,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ebike_abs_controller.commands import COMMAND_APPLY, COMMAND_HOLD, COMMAND_RELEASE
+from ebike_abs_controller.config import bounded
 from ebike_abs_controller.gain_table import check_fields
-from ebike_abs_plant.config import bounded
-from ebike_abs_plant.jit import njit
-from ebike_abs_plant.tyre import TyreCoefficients
-from ebike_abs_plant.valve_timing import COMMAND_APPLY, COMMAND_HOLD, COMMAND_RELEASE
+from ebike_abs_controller.jit import njit
+from ebike_abs_controller.tyre import TyreCoefficients
 
 # parameter vector indices
 LP_REFERENCE_SLIP = 0

@@ -52,7 +52,7 @@ State machine, one transition per evaluation::
     any     --(v_ref < min_active_speed_mps)--> PASSIVE
 
 Commands: PASSIVE and APPLY -> APPLY, RELEASE -> RELEASE, HOLD -> HOLD (constants of
-:mod:`ebike_abs_plant.valve_timing`, equal to ``ebike_abs_msgs/ValveCommand``). Phases equal the
+:mod:`ebike_abs_controller.commands`, from ``ebike_abs_msgs/ValveCommand``). Phases equal the
 ``PHASE_*`` constants of ``ebike_abs_msgs/AbsStatus``; PHASE_FAULT is set by the node's fail-safe,
 never by this kernel. With ``evaluation_period_s > 0`` the boundaries are evaluated only when at
 least that long has passed since the last evaluation; in between the last command is repeated
@@ -68,18 +68,18 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ebike_abs_controller.commands import (
+    COMMAND_APPLY,
+    COMMAND_HOLD,
+    COMMAND_RELEASE,
+    PHASE_APPLY,
+    PHASE_HOLD,
+    PHASE_PASSIVE,
+    PHASE_RELEASE,
+)
+from ebike_abs_controller.config import ConfigError, bounded
 from ebike_abs_controller.gain_table import check_fields
-from ebike_abs_plant.config import ConfigError, bounded
-from ebike_abs_plant.jit import njit
-from ebike_abs_plant.valve_timing import COMMAND_APPLY, COMMAND_HOLD, COMMAND_RELEASE
-
-# phases (= ebike_abs_msgs/AbsStatus PHASE_*)
-PHASE_PASSIVE = 0
-PHASE_APPLY = 1
-PHASE_RELEASE = 2
-PHASE_HOLD = 3
-PHASE_FAULT = 4
-PHASE_NAMES = ('PASSIVE', 'APPLY', 'RELEASE', 'HOLD', 'FAULT')
+from ebike_abs_controller.jit import njit
 
 P_BOUNDARIES = ('P1', 'P2', 'P3')
 R_BOUNDARIES = ('R1', 'R2', 'R3', 'R4', 'R5')

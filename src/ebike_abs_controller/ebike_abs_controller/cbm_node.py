@@ -53,6 +53,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import ParameterDescriptor, ParameterType, SetParametersResult
 from rclpy.exceptions import (
@@ -65,7 +66,10 @@ from rclpy.parameter import Parameter
 from rclpy.qos import qos_profile_sensor_data
 from std_msgs.msg import Header
 
-from ebike_abs_controller.cbm import P_BOUNDARIES, PHASE_FAULT, PHASE_NAMES, R_BOUNDARIES, CbmParams
+from ebike_abs_controller.bike_parameters import load_bike_params
+from ebike_abs_controller.cbm import P_BOUNDARIES, R_BOUNDARIES, CbmParams
+from ebike_abs_controller.commands import COMMAND_APPLY, COMMAND_NAMES, PHASE_FAULT, PHASE_NAMES
+from ebike_abs_controller.config import ConfigError, from_mapping
 from ebike_abs_controller.controller import (
     GAIN_NAMES,
     Controller,
@@ -76,9 +80,7 @@ from ebike_abs_controller.controller import (
     settings_from_parameters,
 )
 from ebike_abs_controller.fault_monitor import FAULT_NAMES, FaultMonitor, FaultSettings
-from ebike_abs_msgs.msg import AbsStatus, ValveCommand, WheelSpeed
-from ebike_abs_plant.config import ConfigError, from_mapping
-from ebike_abs_plant.node_params import (
+from ebike_abs_controller.node_params import (
     ParameterError,
     ParameterSpec,
     StepKind,
@@ -90,8 +92,8 @@ from ebike_abs_plant.node_params import (
     stamp_seconds,
     stream_qos,
 )
-from ebike_abs_plant.parameters import load_bike_params
-from ebike_abs_plant.valve_timing import COMMAND_APPLY, COMMAND_NAMES
+from ebike_abs_controller.wheel_sample import sample_from_message, wheel_sample
+from ebike_abs_msgs.msg import AbsStatus, ValveCommand, WheelSpeed
 
 NODE_NAME = 'cbm'
 STATUS_RATE_MIN_HZ = 0.1
@@ -261,7 +263,8 @@ class AbsControllerNode(Node):
         self._failsafe_step: int | None = None  # step the timeout command answered in advance
         self._last_speed_radps = math.nan
         self._last_fault_code = self._monitor.fault_code
-        self._controller.step(0.0, 0.0, False)  # compile the kernel before the first sample
+        self._front_sample = wheel_sample(0.0, valid=False)
+        self._controller.step(0.0, self._front_sample)  # compile the kernel before the first sample
         self._controller.reset()
 
         # reliable and deep: a command per sample, none lost to a recorder that falls behind
@@ -426,10 +429,13 @@ class AbsControllerNode(Node):
     def _now_s(self) -> float:
         return self.get_clock().now().nanoseconds * 1e-9
 
-    def _answer(
-        self, header: Header, step: int, omega_radps: float, valid: bool, true_slip: float
-    ) -> None:
-        """Answer one sample with a ValveCommand (see the module docstring)."""
+    def _answer(self, header: Header, step: int, front: np.ndarray, true_slip: float) -> None:
+        """Answer one sample with a ValveCommand (see the module docstring).
+
+        ``front``: the (1,) WHEEL_SAMPLE_DTYPE array of the sample.
+        """
+        omega_radps = float(front[0]['speed_radps'])
+        valid = bool(front[0]['valid'])
         kind = classify_step(step, self._last_step)
         if kind == StepKind.REPEAT:
             self._command_publisher.publish(self._last_answer)
@@ -440,7 +446,7 @@ class AbsControllerNode(Node):
             self._failsafe_step = None
         stamp_s = stamp_seconds(header.stamp)
         if self._monitor.check_sample(stamp_s, omega_radps, valid, self._now_s()):
-            self._controller.step(stamp_s, omega_radps, valid, true_slip)
+            self._controller.step(stamp_s, front, true_slip=true_slip)
             if valid:
                 self._last_speed_radps = omega_radps
         else:
@@ -583,7 +589,8 @@ class CbmNode(AbsControllerNode):
         )
 
     def _on_wheel_speed(self, sample: WheelSpeed) -> None:
-        self._answer(sample.header, sample.step, sample.wheel_speed_radps, sample.valid, math.nan)
+        sample_from_message(sample, self._front_sample)
+        self._answer(sample.header, sample.step, self._front_sample, math.nan)
 
 
 def main(args: list[str] | None = None) -> int:

@@ -60,30 +60,35 @@ from ebike_abs_controller.baselines import (
     bangbang_command,
     oracle_command,
 )
+from ebike_abs_controller.bike_parameters import load_bike_params
 from ebike_abs_controller.cbm import (
     B_PHASE,
     B_REFERENCE_SPEED_MPS,
     CBM_PARAM_COUNT,
     CBM_STATE_COUNT,
-    PHASE_APPLY,
-    PHASE_HOLD,
-    PHASE_PASSIVE,
-    PHASE_RELEASE,
     CbmParams,
     cbm_update,
     initial_cbm_state,
 )
+from ebike_abs_controller.commands import (
+    COMMAND_APPLY,
+    COMMAND_HOLD,
+    COMMAND_RELEASE,
+    PHASE_APPLY,
+    PHASE_HOLD,
+    PHASE_PASSIVE,
+    PHASE_RELEASE,
+)
+from ebike_abs_controller.config import ConfigError, bounded, config_path, from_mapping, load_yaml
 from ebike_abs_controller.gain_table import (
     PACKAGE,
     check_fields,
     gains_for_surface,
     load_gain_table,
 )
-from ebike_abs_plant.config import ConfigError, bounded, config_path, from_mapping, load_yaml
-from ebike_abs_plant.jit import njit
-from ebike_abs_plant.parameters import load_bike_params
-from ebike_abs_plant.tyre import load_tyre_table, tyre_for_surface
-from ebike_abs_plant.valve_timing import COMMAND_APPLY, COMMAND_HOLD, COMMAND_RELEASE
+from ebike_abs_controller.jit import njit
+from ebike_abs_controller.tyre import load_tyre_table, tyre_for_surface
+from ebike_abs_controller.wheel_sample import empty_samples
 
 KINDS = ('none', 'cbm', 'bangbang', 'oracle')
 KIND_NONE = 0
@@ -277,7 +282,7 @@ def initial_controller_state(n: int) -> np.ndarray:
 
 
 @njit
-def controller_step(i, ctrl_state, time_s, omega_meas, valid, true_slip, params):
+def controller_step(i, ctrl_state, time_s, front, rear, true_slip, params):
     """One control step of episode ``i``; returns the valve command.
 
     Parameters
@@ -287,11 +292,12 @@ def controller_step(i, ctrl_state, time_s, omega_meas, valid, true_slip, params)
     ctrl_state : (N, CONTROLLER_STATE_COUNT) float64
         From :func:`initial_controller_state`, updated in place.
     time_s : float
-        Time stamp of the wheel-speed sample (strictly increasing per episode).
-    omega_meas : float
-        Measured wheel angular speed [rad/s].
-    valid : bool
-        Sensor validity flag of the sample (invalid samples do not enter the estimate).
+        Time stamp of the wheel-speed samples (strictly increasing per episode).
+    front : record of WHEEL_SAMPLE_DTYPE
+        Front wheel sample (:mod:`~ebike_abs_controller.wheel_sample`); invalid samples do not
+        enter the estimate.
+    rear : record of WHEEL_SAMPLE_DTYPE
+        Rear wheel sample of the same instant (``present`` False: no rear sensor).
     true_slip : float
         Slip the baselines act on (the plant's relaxed slip, eq. 2.10; ignored by none and cbm).
     params : (CONTROLLER_PARAM_COUNT,) float64
@@ -303,7 +309,14 @@ def controller_step(i, ctrl_state, time_s, omega_meas, valid, true_slip, params)
         COMMAND_APPLY, COMMAND_HOLD or COMMAND_RELEASE.
     """
     estimator_state = ctrl_state[:, K_ESTIMATOR:K_CBM]
-    estimator_update(i, estimator_state, time_s, omega_meas, valid, params[CP_ESTIMATOR:CP_CBM])
+    estimator_update(
+        i,
+        estimator_state,
+        time_s,
+        front.speed_radps,
+        front.valid,
+        params[CP_ESTIMATOR:CP_CBM],
+    )
     kind = int(params[CP_KIND])
     if kind == KIND_CBM:
         cbm_state = ctrl_state[:, K_CBM:K_PHASE]
@@ -352,6 +365,7 @@ class Controller:
         self._params = params
         self._vector = params.as_array()
         self._state = initial_controller_state(1)
+        self._no_rear = empty_samples(1)
 
     @property
     def params(self) -> ControllerParams:
@@ -370,18 +384,22 @@ class Controller:
         self._state = initial_controller_state(1)
 
     def step(
-        self, time_s: float, omega_radps: float, valid: bool = True, true_slip: float = math.nan
+        self,
+        time_s: float,
+        front: np.ndarray,
+        rear: np.ndarray | None = None,
+        true_slip: float = math.nan,
     ) -> int:
-        """Answer one wheel-speed sample with a valve command (see :func:`controller_step`)."""
+        """Answer one wheel-speed sample with a valve command (see :func:`controller_step`).
+
+        ``front`` and ``rear`` are (1,) arrays of WHEEL_SAMPLE_DTYPE
+        (:func:`~ebike_abs_controller.wheel_sample.wheel_sample`); ``rear`` None: no rear sensor.
+        """
+        if rear is None:
+            rear = self._no_rear
         return int(
             controller_step(
-                0,
-                self._state,
-                float(time_s),
-                float(omega_radps),
-                bool(valid),
-                float(true_slip),
-                self._vector,
+                0, self._state, float(time_s), front[0], rear[0], float(true_slip), self._vector
             )
         )
 

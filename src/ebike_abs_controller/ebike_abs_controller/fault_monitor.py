@@ -24,8 +24,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from ebike_abs_controller.config import bounded
 from ebike_abs_controller.gain_table import check_fields
-from ebike_abs_plant.config import bounded
 
 FAULT_NONE = 0
 FAULT_SENSOR_TIMEOUT = 1

@@ -12,7 +12,7 @@ File format of ``config/cbm_gains.yaml`` (the thesis's values: ``config/cbm_gain
         fitness: 4.22                # optional: GA fitness (e.g. braking distance, m)
 
 The GA tuner writes the same format with :func:`save_gain_table`. A surface is selected by name;
-an unknown name is a :class:`ebike_abs_plant.config.ConfigError` that lists the known ones.
+an unknown name is a :class:`ebike_abs_controller.config.ConfigError` that lists the known ones.
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ from pathlib import Path
 
 import yaml
 
-from ebike_abs_plant.config import ConfigError, bounded, config_path, from_mapping, load_yaml
+from ebike_abs_controller.config import ConfigError, bounded, config_path, from_mapping, load_yaml
 
 PACKAGE = 'ebike_abs_controller'
 DEFAULT_GAIN_TABLE = 'cbm_gains.yaml'
@@ -34,7 +34,7 @@ THESIS_GAIN_TABLE = 'cbm_gains_thesis.yaml'
 def check_fields(instance: object, source: str) -> None:
     """Check the numeric fields of dataclass ``instance`` against their ``bounded`` metadata.
 
-    The same checks :func:`ebike_abs_plant.config.from_mapping` applies to file values, for
+    The same checks :func:`ebike_abs_controller.config.from_mapping` applies to file values, for
     dataclasses built directly in code. Raises :class:`ConfigError` naming ``source``, the field
     and the bad value.
     """

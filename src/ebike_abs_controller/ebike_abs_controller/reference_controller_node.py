@@ -28,8 +28,9 @@ from typing import Any
 from rclpy.qos import qos_profile_sensor_data
 
 from ebike_abs_controller.cbm_node import AbsControllerNode
+from ebike_abs_controller.node_params import ParameterSpec, run_node
+from ebike_abs_controller.wheel_sample import wheel_sample
 from ebike_abs_msgs.msg import PlantState
-from ebike_abs_plant.node_params import ParameterSpec, run_node
 
 NODE_NAME = 'reference_controller'
 CONTROLLERS = ('bangbang', 'oracle')
@@ -81,7 +82,7 @@ class ReferenceControllerNode(AbsControllerNode):
     def _on_plant_state(self, state: PlantState) -> None:
         relaxed = self.get_parameter('slip_source').value == 'relaxed'
         slip = state.relaxed_slip if relaxed else state.kinematic_slip
-        self._answer(state.header, state.step, state.wheel_speed_radps, True, slip)
+        self._answer(state.header, state.step, wheel_sample(state.wheel_speed_radps), slip)
 
 
 def main(args: list[str] | None = None) -> int:

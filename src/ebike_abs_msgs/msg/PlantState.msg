@@ -28,3 +28,14 @@ float64 acceleration_mps2             # dv_x/dt
 bool hold_valve_open                  # valve states the plant integrated over the last period
 bool release_valve_open
 bool finished                         # stop speed reached or max duration elapsed
+
+# rear wheel and pitch (model two_wheel; in single_wheel the rear wheel rolls with the bike and
+# the bike does not pitch)
+float64 rear_wheel_speed_radps        # rear wheel angular speed (drives the rear tone wheel)
+float64 rear_wheel_angle_rad          # integral of the rear wheel speed since the start
+float64 rear_normal_force_n           # rear tyre normal load, never negative
+float64 pitch_angle_rad               # forward pitch of bike + rider about the front contact (nose down > 0)
+float64 pitch_rate_radps
+float64 rear_lift_m                   # height of the rear contact above the road (0: on the ground)
+bool pitched_over                     # the centre of mass passed over the front contact
+float64 peak_friction                 # peak friction coefficient of the surface under the front tyre

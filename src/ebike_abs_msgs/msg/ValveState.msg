@@ -9,3 +9,4 @@ builtin_interfaces/Time hold_valve_last_switch      # when the hold valve last c
 builtin_interfaces/Time release_valve_last_switch   # when the release valve last changed state
 uint32 switch_count                   # valve state changes since start (both valves)
 uint32 refused_switch_count           # commanded changes delayed by the switching-rate limit
+bool fail_safe                        # de-energised (hold open, release closed): no command in time

@@ -46,9 +46,7 @@ import math
 
 import numpy as np
 
-from ebike_abs_plant.hydraulics import caliper_pressure_step
-from ebike_abs_plant.jit import njit
-from ebike_abs_plant.parameters import (
+from ebike_abs_controller.bike_parameters import (
     P_AXLE_DAMPING,
     P_COG_HEIGHT,
     P_DAMPING,
@@ -67,8 +65,10 @@ from ebike_abs_plant.parameters import (
     P_UNSPRUNG_MASS,
     P_WHEELBASE,
 )
+from ebike_abs_controller.jit import njit
+from ebike_abs_controller.tyre import friction_coefficient, friction_slope
+from ebike_abs_plant.hydraulics import caliper_pressure_step
 from ebike_abs_plant.road import height_at
-from ebike_abs_plant.tyre import friction_coefficient, friction_slope
 
 # state columns
 S_POSITION = 0

@@ -11,7 +11,7 @@ caliper pressure with it through the open hold valve, and the non-return path of
 does the same when the hold valve is closed. It is never below 0.
 """
 
-from ebike_abs_plant.jit import njit
+from ebike_abs_controller.jit import njit
 
 
 @njit

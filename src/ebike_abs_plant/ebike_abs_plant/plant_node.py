@@ -73,10 +73,9 @@ from rosgraph_msgs.msg import Clock as ClockMessage
 from std_msgs.msg import Float64, Header
 from std_srvs.srv import Trigger
 
-from ebike_abs_msgs.msg import PlantState, ValveState
-from ebike_abs_plant import bike_dynamics as bd
-from ebike_abs_plant.config import ConfigError
-from ebike_abs_plant.node_params import (
+from ebike_abs_controller.bike_parameters import BikeParams, load_bike_params
+from ebike_abs_controller.config import ConfigError
+from ebike_abs_controller.node_params import (
     NS_PER_S,
     SEED_MAX,
     STREAM_DEPTH,
@@ -91,7 +90,9 @@ from ebike_abs_plant.node_params import (
     run_node,
     stream_qos,
 )
-from ebike_abs_plant.parameters import BikeParams, load_bike_params
+from ebike_abs_controller.tyre import SURFACES, TyreCoefficients, load_tyre_table, tyre_for_surface
+from ebike_abs_msgs.msg import PlantState, ValveState
+from ebike_abs_plant import bike_dynamics as bd
 from ebike_abs_plant.road import (
     FLAT,
     ROAD_CLASSES,
@@ -106,7 +107,6 @@ from ebike_abs_plant.scenario import (
     lever_pressure_at,
     load_simulation_settings,
 )
-from ebike_abs_plant.tyre import SURFACES, TyreCoefficients, load_tyre_table, tyre_for_surface
 
 NODE_NAME = 'plant'
 LOCKSTEP = 'lockstep'

@@ -18,8 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ebike_abs_plant.config import ConfigError, bounded, config_path, from_mapping, load_yaml
-from ebike_abs_plant.jit import njit
+from ebike_abs_controller.config import ConfigError, bounded, config_path, from_mapping, load_yaml
+from ebike_abs_controller.jit import njit
 
 PACKAGE = 'ebike_abs_plant'
 ROAD_CLASSES = ('A', 'B', 'C', 'D', 'E', 'F')

@@ -10,7 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-from ebike_abs_plant.config import (
+from ebike_abs_controller.config import (
     ConfigError,
     bounded,
     check_ranges,
@@ -18,9 +18,9 @@ from ebike_abs_plant.config import (
     from_mapping,
     load_yaml,
 )
-from ebike_abs_plant.jit import njit
+from ebike_abs_controller.jit import njit
+from ebike_abs_controller.tyre import SURFACES
 from ebike_abs_plant.road import FLAT, ROAD_CLASSES
-from ebike_abs_plant.tyre import SURFACES
 
 PACKAGE = 'ebike_abs_plant'
 KMH_PER_MPS = 3.6

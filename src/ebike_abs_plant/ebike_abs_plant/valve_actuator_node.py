@@ -26,10 +26,13 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from std_msgs.msg import Header
 
-from ebike_abs_msgs.msg import ValveCommand, ValveState
-from ebike_abs_plant import valve_timing as vt
-from ebike_abs_plant.config import from_mapping
-from ebike_abs_plant.node_params import (
+from ebike_abs_controller.commands import (
+    COMMAND_APPLY,
+    COMMAND_HOLD,
+    COMMAND_RELEASE,
+)
+from ebike_abs_controller.config import from_mapping
+from ebike_abs_controller.node_params import (
     LockstepAnswers,
     ParameterValue,
     build_changed,
@@ -40,6 +43,8 @@ from ebike_abs_plant.node_params import (
     stamp_seconds,
     stream_qos,
 )
+from ebike_abs_msgs.msg import ValveCommand, ValveState
+from ebike_abs_plant import valve_timing as vt
 
 NODE_NAME = 'valve_actuator'
 VALVE_DESCRIPTIONS = {
@@ -50,7 +55,7 @@ VALVE_DESCRIPTIONS = {
     'release_close_delay_s': 'release (outlet) valve closing time, s',
 }
 VALVE_MAXIMA = {'max_switch_rate_hz': 1.0e4}
-COMMANDS = (vt.COMMAND_APPLY, vt.COMMAND_HOLD, vt.COMMAND_RELEASE)
+COMMANDS = (COMMAND_APPLY, COMMAND_HOLD, COMMAND_RELEASE)
 
 
 class ValveActuatorNode(Node):
@@ -79,7 +84,7 @@ class ValveActuatorNode(Node):
         self._state = vt.initial_valve_state(1)
         self.invalid_command_count = 0
         # compile the kernel now, not on the first command of the handshake
-        vt.update_valves(0, vt.initial_valve_state(1), vt.COMMAND_APPLY, 0.0, self._valve_array)
+        vt.update_valves(0, vt.initial_valve_state(1), COMMAND_APPLY, 0.0, self._valve_array)
 
         # reliable and deep (stream_qos): no state lost to a recorder that falls behind
         publisher = self.create_publisher(ValveState, 'abs/valve_state', stream_qos(True))
@@ -104,11 +109,11 @@ class ValveActuatorNode(Node):
         if code not in COMMANDS:
             self.invalid_command_count += 1
             self.get_logger().error(
-                f'valve command {code} of step {command.step} is not APPLY ({vt.COMMAND_APPLY}), '
-                f'HOLD ({vt.COMMAND_HOLD}) or RELEASE ({vt.COMMAND_RELEASE}): acting as APPLY '
+                f'valve command {code} of step {command.step} is not APPLY ({COMMAND_APPLY}), '
+                f'HOLD ({COMMAND_HOLD}) or RELEASE ({COMMAND_RELEASE}): acting as APPLY '
                 '(valves de-energised)'
             )
-            code = vt.COMMAND_APPLY
+            code = COMMAND_APPLY
         hold_open, release_open = vt.update_valves(
             0, self._state, code, stamp_seconds(command.header.stamp), self._valve_array
         )

@@ -30,15 +30,15 @@ from pathlib import Path
 
 import numpy as np
 
-from ebike_abs_plant.config import bounded, config_path, from_mapping, load_yaml
-from ebike_abs_plant.jit import njit
+from ebike_abs_controller.commands import (
+    COMMAND_APPLY,
+    COMMAND_RELEASE,
+)  # noqa: F401 (re-exported)
+from ebike_abs_controller.config import bounded, config_path, from_mapping, load_yaml
+from ebike_abs_controller.jit import njit
 
 PACKAGE = 'ebike_abs_plant'
 
-COMMAND_APPLY = 0
-COMMAND_HOLD = 1
-COMMAND_RELEASE = 2
-COMMAND_NAMES = ('APPLY', 'HOLD', 'RELEASE')
 
 # state columns
 V_HOLD_OPEN = 0  # 1.0 open, 0.0 closed (physical state)

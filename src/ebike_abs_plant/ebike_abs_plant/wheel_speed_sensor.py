@@ -29,8 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ebike_abs_plant.config import ConfigError, bounded, config_path, from_mapping, load_yaml
-from ebike_abs_plant.jit import njit
+from ebike_abs_controller.config import ConfigError, bounded, config_path, from_mapping, load_yaml
+from ebike_abs_controller.jit import njit
 
 PACKAGE = 'ebike_abs_plant'
 MODES = ('ideal', 'tone_wheel')
@@ -207,6 +207,29 @@ def sample_sensor(i, state, wheel_speed_radps, wheel_angle_rad, time_s, params):
     if sample_index < latency:
         return 0.0, False
     return delayed_speed, delayed_valid
+
+
+@njit
+def fill_sample(out, state_row, speed_radps, valid, params):
+    """Write one controller input record (``WHEEL_SAMPLE_DTYPE``) of this sensor.
+
+    ``speed_radps`` and ``valid`` are what :func:`sample_sensor` returned; the raw tone-wheel
+    fields come from the sensor state ``state_row`` (zero in the ideal mode), as in
+    :func:`sensor_fields`.
+    """
+    out.speed_radps = speed_radps
+    out.valid = valid
+    out.present = True
+    if params[WP_MODE] == MODE_TONE_WHEEL:
+        out.teeth_per_revolution = round(2.0 * math.pi / params[WP_PITCH_RAD])
+        out.edge_count = state_row[W_EDGE_COUNT]
+        out.last_tooth_period_s = max(state_row[W_LAST_PERIOD_S], 0.0)
+        if state_row[W_LAST_EDGE_S] >= 0.0:
+            out.time_since_last_edge_s = max(
+                state_row[W_LAST_TIME_S] - state_row[W_LAST_EDGE_S], 0.0
+            )
+        else:
+            out.time_since_last_edge_s = 0.0
 
 
 def sensor_fields(state_row: np.ndarray) -> dict[str, float]:

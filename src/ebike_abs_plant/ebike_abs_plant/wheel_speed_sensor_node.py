@@ -3,11 +3,11 @@
 Subscribes ``plant/state`` (ebike_abs_msgs/PlantState) with sensor-data QoS (best effort: it
 matches the plant's reliable and best-effort publishers alike) and publishes ``wheel/speed``
 (ebike_abs_msgs/WheelSpeed) with the plant's stream QoS
-(:func:`ebike_abs_plant.node_params.stream_qos`): with ``reliable_streams: true`` (the default, for
-a plant in lock-step) RELIABLE keep-last ``STREAM_DEPTH`` (5000), so that a recorder gets every
-sample; with ``false`` (for a plant in real-time mode, which publishes best effort) DESIGN.md's
-sensor-data QoS. ``reliable_streams`` is read-only: the QoS is fixed when the node starts. Names
-are relative to the node's namespace.
+(:func:`ebike_abs_controller.node_params.stream_qos`): with ``reliable_streams: true`` (the
+default, for a plant in lock-step) RELIABLE keep-last ``STREAM_DEPTH`` (5000), so that a
+recorder gets every sample; with ``false`` (for a plant in real-time mode, which publishes best
+effort) DESIGN.md's sensor-data QoS. ``reliable_streams`` is read-only: the QoS is fixed when
+the node starts. Names are relative to the node's namespace.
 
 On each state it calls :func:`ebike_abs_plant.wheel_speed_sensor.sample_sensor` with the state's
 true ``wheel_speed_radps`` and ``wheel_angle_rad`` at the state's stamp, and publishes the
@@ -34,9 +34,8 @@ from rclpy.parameter import Parameter
 from rclpy.qos import qos_profile_sensor_data
 from std_msgs.msg import Header
 
-from ebike_abs_msgs.msg import PlantState, WheelSpeed
-from ebike_abs_plant.config import from_mapping
-from ebike_abs_plant.node_params import (
+from ebike_abs_controller.config import from_mapping
+from ebike_abs_controller.node_params import (
     SEED_MAX,
     STREAM_DEPTH,
     LockstepAnswers,
@@ -50,6 +49,7 @@ from ebike_abs_plant.node_params import (
     stamp_seconds,
     stream_qos,
 )
+from ebike_abs_msgs.msg import PlantState, WheelSpeed
 from ebike_abs_plant.scenario import load_simulation_settings
 from ebike_abs_plant.wheel_speed_sensor import (
     MODES,

@@ -20,8 +20,8 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from ebike_abs_plant.config import ConfigError
-from ebike_abs_plant.parameters import load_bike_params
+from ebike_abs_controller.bike_parameters import load_bike_params
+from ebike_abs_controller.config import ConfigError
 from ebike_abs_tuner.bag_io import BagError, RunTrace, read_run_trace
 from ebike_abs_tuner.kpis import DEFAULT_WINDOW_S, KMH_PER_MPS, compute_kpis
 from ebike_abs_tuner.plots import plot_comparison, plot_run

@@ -26,14 +26,16 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
+from ebike_abs_controller.bike_parameters import BikeParams, load_bike_params
 from ebike_abs_controller.controller import (
     ControllerParams,
     controller_step,
     initial_controller_state,
 )
+from ebike_abs_controller.jit import njit, njit_parallel, prange
+from ebike_abs_controller.tyre import TyreCoefficients, load_tyre_table, tyre_for_surface
+from ebike_abs_controller.wheel_sample import empty_samples
 from ebike_abs_plant import bike_dynamics as bd
-from ebike_abs_plant.jit import njit, njit_parallel, prange
-from ebike_abs_plant.parameters import BikeParams, load_bike_params
 from ebike_abs_plant.road import RoadSettings, generate_profile, load_road_config
 from ebike_abs_plant.scenario import (
     Scenario,
@@ -41,7 +43,6 @@ from ebike_abs_plant.scenario import (
     lever_pressure_at,
     load_simulation_settings,
 )
-from ebike_abs_plant.tyre import TyreCoefficients, load_tyre_table, tyre_for_surface
 from ebike_abs_plant.valve_timing import (
     COMMAND_RELEASE,
     ValveParams,
@@ -51,6 +52,7 @@ from ebike_abs_plant.valve_timing import (
 )
 from ebike_abs_plant.wheel_speed_sensor import (
     SensorParams,
+    fill_sample,
     initial_sensor_state,
     load_sensor_params,
     sample_sensor,
@@ -269,6 +271,8 @@ class BatchRunner:
             state,
             outputs,
             initial_sensor_state(count),
+            empty_samples(count),
+            empty_samples(count),
             initial_controller_state(count),
             initial_valve_state(count),
             tyres,
@@ -311,6 +315,8 @@ def _run_batch(
     state,
     outputs,
     sensor_state,
+    front_samples,
+    rear_samples,
     controller_state,
     valve_state,
     tyres,
@@ -336,6 +342,8 @@ def _run_batch(
             state,
             outputs,
             sensor_state,
+            front_samples,
+            rear_samples,
             controller_state,
             valve_state,
             tyres,
@@ -363,6 +371,8 @@ def _run_episode(
     state,
     outputs,
     sensor_state,
+    front_samples,
+    rear_samples,
     controller_state,
     valve_state,
     tyres,
@@ -408,12 +418,13 @@ def _run_episode(
             time_s,
             sensor_params[i],
         )
+        fill_sample(front_samples[i], sensor_state[i], measured, valid, sensor_params[i])
         command = controller_step(
             i,
             controller_state,
             time_s,
-            measured,
-            valid,
+            front_samples[i],
+            rear_samples[i],
             row[bd.S_RELAXED_SLIP],
             controller_params[i],
         )

@@ -46,11 +46,11 @@ from typing import NoReturn
 
 import numpy as np
 
+from ebike_abs_controller.bike_parameters import load_bike_params
+from ebike_abs_controller.config import ConfigError, config_path, load_yaml
 from ebike_abs_controller.gain_table import SurfaceGains, gains_for_surface, load_gain_table
-from ebike_abs_plant.config import ConfigError, config_path, load_yaml
-from ebike_abs_plant.parameters import load_bike_params
+from ebike_abs_controller.tyre import SURFACES
 from ebike_abs_plant.scenario import Scenario, load_simulation_settings
-from ebike_abs_plant.tyre import SURFACES
 from ebike_abs_tuner.analyze import run_kpis
 from ebike_abs_tuner.bag_io import BagError, RunTrace, read_run_trace
 from ebike_abs_tuner.graph_episode import (

@@ -44,12 +44,12 @@ from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
 
+from ebike_abs_controller.config import ConfigError
+from ebike_abs_controller.node_params import SEED_MAX
+from ebike_abs_controller.tyre import SURFACES
 from ebike_abs_msgs.action import RunEpisode
-from ebike_abs_plant.config import ConfigError
-from ebike_abs_plant.node_params import SEED_MAX
 from ebike_abs_plant.road import FLAT, ROAD_CLASSES
 from ebike_abs_plant.scenario import KMH_PER_MPS, Scenario
-from ebike_abs_plant.tyre import SURFACES
 from ebike_abs_tuner.graph_episode import (
     EpisodeCancelledError,
     EpisodeRequest,

@@ -56,9 +56,9 @@ from rclpy.node import Node
 from rclpy.qos import QoSProfile
 from std_srvs.srv import Trigger
 
+from ebike_abs_controller.config import ConfigError, config_path
+from ebike_abs_controller.node_params import STREAM_DEPTH
 from ebike_abs_msgs.msg import PlantState, ValveCommand
-from ebike_abs_plant.config import ConfigError, config_path
-from ebike_abs_plant.node_params import STREAM_DEPTH
 from ebike_abs_plant.scenario import Scenario
 from ebike_abs_tuner.kpis import APPLY, DEFAULT_WINDOW_S, compute_kpis
 

@@ -12,7 +12,7 @@ import re
 from collections.abc import Callable, Mapping
 from pathlib import Path
 
-from ebike_abs_plant.config import ConfigError, config_path, load_yaml
+from ebike_abs_controller.config import ConfigError, config_path, load_yaml
 
 SURFACES = ('dry', 'wet', 'snow', 'ice')
 THESIS_TABLE_KEY = 'thesis_table_3_3_m'

@@ -16,10 +16,10 @@ import argparse
 import json
 import sys
 
+from ebike_abs_controller.config import ConfigError
 from ebike_abs_controller.controller import load_controller_settings
-from ebike_abs_plant.config import ConfigError
+from ebike_abs_controller.tyre import SURFACES
 from ebike_abs_plant.road import FLAT, ROAD_CLASSES
-from ebike_abs_plant.tyre import SURFACES
 from ebike_abs_tuner.batch_runner import BatchRunner
 
 CONTROLLERS = ('cbm', 'bangbang', 'oracle')

@@ -21,11 +21,11 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+from ebike_abs_controller.config import ConfigError
 from ebike_abs_controller.controller import load_controller_settings
 from ebike_abs_controller.gain_table import save_gain_table
-from ebike_abs_plant.config import ConfigError
+from ebike_abs_controller.tyre import SURFACES
 from ebike_abs_plant.scenario import Scenario
-from ebike_abs_plant.tyre import SURFACES
 from ebike_abs_tuner.batch_runner import BatchRunner
 from ebike_abs_tuner.genetic_algorithm import GenerationResult
 from ebike_abs_tuner.graph_episode import EpisodeRequest, GraphEpisodeError, run_graph_episode

@@ -27,11 +27,11 @@ from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import QoSDurabilityPolicy, QoSProfile, QoSReliabilityPolicy
 
+from ebike_abs_controller.config import ConfigError
 from ebike_abs_controller.controller import ControllerParams, load_controller_settings
 from ebike_abs_controller.gain_table import save_gain_table
 from ebike_abs_msgs.action import RunEpisode
 from ebike_abs_msgs.msg import GenerationReport
-from ebike_abs_plant.config import ConfigError
 from ebike_abs_plant.scenario import Scenario
 from ebike_abs_tuner import tune
 from ebike_abs_tuner.batch_runner import BatchRunner

@@ -27,9 +27,9 @@ from pathlib import Path
 
 import numpy as np
 
+from ebike_abs_controller.config import ConfigError, config_path, load_yaml
 from ebike_abs_controller.controller import ControllerParams
 from ebike_abs_controller.gain_table import SurfaceGains
-from ebike_abs_plant.config import ConfigError, config_path, load_yaml
 from ebike_abs_plant.scenario import Scenario
 from ebike_abs_tuner.batch_runner import BatchResult, BatchRunner
 from ebike_abs_tuner.genetic_algorithm import (

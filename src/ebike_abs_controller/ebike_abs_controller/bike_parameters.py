@@ -12,9 +12,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ebike_abs_plant.config import bounded, config_path, from_mapping, load_yaml
+from ebike_abs_controller.config import bounded, config_path, from_mapping, load_yaml
 
-PACKAGE = 'ebike_abs_plant'
+PACKAGE = 'ebike_abs_controller'
 
 
 @dataclass(frozen=True)

@@ -47,7 +47,7 @@ from rclpy.qos import (
     qos_profile_sensor_data,
 )
 
-from ebike_abs_plant.config import ConfigError
+from ebike_abs_controller.config import ConfigError
 
 ParameterValue = bool | int | float | str
 
@@ -142,7 +142,7 @@ def dataclass_specs(
     ----------
     cls : type
         A dataclass of the cores whose numeric fields are declared with
-        :func:`ebike_abs_plant.config.bounded`; their ranges become the descriptor ranges (a
+        :func:`ebike_abs_controller.config.bounded`; their ranges become the descriptor ranges (a
         strict minimum is checked again when the dataclass is built from the values).
     defaults : instance of ``cls``
         Default values, normally loaded from ``config/``.

@@ -12,10 +12,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ebike_abs_plant.config import ConfigError, bounded, config_path, from_mapping, load_yaml
-from ebike_abs_plant.jit import njit
+from ebike_abs_controller.config import ConfigError, bounded, config_path, from_mapping, load_yaml
+from ebike_abs_controller.jit import njit
 
-PACKAGE = 'ebike_abs_plant'
+PACKAGE = 'ebike_abs_controller'
 SURFACES = ('dry', 'wet', 'snow', 'ice')
 
 # indices into TyreCoefficients.as_array()

@@ -16,6 +16,7 @@ config_files = [
         'tyres.yaml',
         'cbm_gains.yaml',
         'cbm_gains_thesis.yaml',
+        'cbm_gains_round1.yaml',
         'cbm.params.yaml',
     )
 ]

@@ -7,7 +7,8 @@ vehicle:
   unsprung_mass_kg: 12.0            # m_u
   cog_height_m: 1.0                 # h_G, load transfer (eq. 2.8)
   wheelbase_m: 1.2                  # L
-  wheel_radius_m: 0.3517            # R_wheel
+  wheel_radius_m: 0.3517            # R_wheel (front)
+  rear_wheel_radius_m: 0.3517       # rear wheel; not in the thesis: taken equal to the front's
   wheel_inertia_kgm2: 0.1570        # J_omega
   rolling_torque_nm: 0.0            # M_r (neglected in the thesis)
   axle_damping_nms: 0.001           # b_r, N m s/rad

@@ -8,6 +8,7 @@ max_duration_s: 20.0                # an ice stop from 25 to 8 km/h takes ~12.3 
 road_class: A                       # ISO 8608 class A (urban), as in the thesis; or flat
 surface: wet                        # default surface of a single run
 seed: 0                             # road-profile and sensor-noise seed
+rear_sensor: true                   # the bike has a rear wheel-speed sensor (false: front only)
 # plant integration steps per control period, per surface; each was checked by halving the step
 # (test_bike_dynamics.py::test_step_halving_converges, bench/bench_plant.py prints the table)
 substeps_per_period:

@@ -1,8 +1,10 @@
 # ROS 2 parameters of the `wheel_speed_sensor` node:
 #   ros2 run ebike_abs_plant wheel_speed_sensor --ros-args --params-file wheel_speed_sensor.params.yaml
 # The sensor model (mode, sample_rate_hz, teeth_per_revolution, edge_timer_resolution_s,
-# edge_jitter_s, latency_s, speed_noise_radps) defaults to config/sensor.yaml and `seed` to the
-# seed of config/simulation.yaml: set them here only to override those.
+# edge_jitter_s, latency_s, speed_noise_radps; the same for both wheels) defaults to
+# config/sensor.yaml, `seed` (the front sensor's; the rear one's is derived from it) and
+# `rear_sensor` (publish rear_wheel/speed before wheel/speed; read-only) to config/simulation.yaml:
+# set them here only to override those.
 /**:
   ros__parameters:
     use_sim_time: true              # the plant's /clock (lock-step simulation)

@@ -9,12 +9,19 @@ import pytest
 from ebike_abs_controller.config import ConfigError
 from ebike_abs_controller.controller import load_controller_settings
 from ebike_abs_controller.gain_table import load_gain_table
-from ebike_abs_tuner.batch_runner import TRACE_CHANNELS, BatchRunner
+from ebike_abs_plant.wheel_speed_sensor import load_sensor_params, rear_sensor_seed
+from ebike_abs_tuner.batch_runner import TRACE_CHANNELS, BatchRunner, PlantModel
 
 
 @pytest.fixture(scope='module')
 def runner() -> BatchRunner:
-    return BatchRunner()
+    # thesis comparison: the ideal sensor the round-1 gains were tuned with
+    return BatchRunner(PlantModel.load(sensor=load_sensor_params(mode='ideal')))
+
+
+@pytest.fixture(scope='module')
+def tone_runner() -> BatchRunner:
+    return BatchRunner()  # the default: tone wheels with edge jitter on both wheels
 
 
 def cbm(surface: str, k1: float, delay: float):
@@ -114,3 +121,39 @@ def test_plant_step_refinement_barely_changes_a_closed_loop_stop(runner):
     coarse = runner.run([snow], [controller]).braking_distance_m[0]
     fine = runner.run([snow], [controller], substeps_scale=2).braking_distance_m[0]
     assert abs(fine - coarse) / fine < 0.01
+
+
+def test_rear_sensor_measures_the_rear_wheel(tone_runner):
+    assert tone_runner.model.sensor.mode == 'tone_wheel' and tone_runner.model.sensor.edge_jitter_s
+    wet = tone_runner.model.simulation.default_scenario.with_changes(surface='wet')
+    none = load_controller_settings(surface='wet').controller_params('none')
+    result = tone_runner.run([wet, wet.with_changes(rear_sensor=False)], [none], record=True)
+    with_rear, without_rear = result.trace(0), result.trace(1)
+    radius = tone_runner.model.bike.vehicle.rear_wheel_radius_m
+    np.testing.assert_allclose(
+        with_rear['rear_wheel_speed_radps'], with_rear['speed_mps'] / radius, rtol=1e-12
+    )
+    # a tone wheel measures the mean speed over the last tooth period (48 teeth), read up to one
+    # period later: on a slowing wheel it lies between the true speed now and 1.5 tooth periods
+    # ago, up to the 5 us edge jitter (< 0.5 % of a tooth period here)
+    time_s, truth = with_rear['time_s'], with_rear['rear_wheel_speed_radps']
+    measured = with_rear['measured_rear_wheel_speed_radps']
+    settled = time_s > 0.03
+    tooth_period_s = 2.0 * math.pi / 48 / truth
+    earlier = np.interp(time_s - 1.5 * tooth_period_s, time_s, truth)
+    assert np.all(measured[settled] >= truth[settled] * 0.995)
+    assert np.all(measured[settled] <= earlier[settled] * 1.005)
+    assert np.abs(measured[settled] / truth[settled] - 1.0).mean() < 0.03
+    assert np.all(np.isnan(without_rear['measured_rear_wheel_speed_radps']))
+    # the rear sensor does not change the plant: ABS off, same stop with and without it
+    np.testing.assert_array_equal(result.kpis[0], result.kpis[1])
+    np.testing.assert_array_equal(
+        with_rear['measured_wheel_speed_radps'], without_rear['measured_wheel_speed_radps']
+    )
+
+
+def test_rear_sensor_seed_is_derived_and_deterministic():
+    seeds = [rear_sensor_seed(seed) for seed in range(100)]
+    assert seeds == [rear_sensor_seed(seed) for seed in range(100)]
+    assert len(set(seeds)) == 100 and not set(seeds) & set(range(100))
+    assert all(0 <= seed < 2**31 for seed in seeds)

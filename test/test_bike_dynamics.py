@@ -232,6 +232,40 @@ def test_dry_stop_reproduces_the_thesis(models):
     assert run.min_slip > -0.2  # no lock-up on dry
 
 
+def test_rear_wheel_rolls_with_the_bike_in_the_single_wheel_model(models):
+    # thesis scenario: only the front brake acts, the rear wheel rolls unbraked without slip
+    vehicle, params = models.bike.vehicle, models.bike.as_array()
+    assert vehicle.rear_wheel_radius_m == vehicle.wheel_radius_m  # config default: the front's
+    profile = np.zeros((1, 8))
+    tyre = models.tyres['wet'].as_array()[None, :]
+    state = bd.initial_state(
+        np.array([10.0]), vehicle.wheel_radius_m, rear_wheel_radius_m=vehicle.rear_wheel_radius_m
+    )
+    outputs = np.zeros((1, bd.OUTPUT_COUNT))
+    for _ in range(800):  # 0.8 s of a 70 bar step from 36 km/h on wet
+        bd.advance_episode(
+            0, state, outputs, 70.0, True, False, tyre, profile, 1.0, params, 1e-3, 10
+        )
+    row = state[0]
+    rear_radius = vehicle.rear_wheel_radius_m
+    assert row[bd.S_REAR_WHEEL_SPEED] == pytest.approx(row[bd.S_SPEED] / rear_radius, rel=1e-12)
+    assert row[bd.S_REAR_WHEEL_ANGLE] == pytest.approx(row[bd.S_POSITION] / rear_radius, rel=1e-12)
+    # the wet wheel is locked by now; the rear still turns at the bike's speed
+    assert row[bd.S_WHEEL_SPEED] * vehicle.wheel_radius_m < 0.2 * row[bd.S_SPEED]
+    # quasi-static rear load: m g (1 - lambda) - dF_z of eq. 2.8
+    static_rear = models.bike.static_rear_load_n
+    assert static_rear == pytest.approx(108.8 * 9.8 * 0.625, abs=1e-9)
+    assert outputs[0, bd.O_REAR_FZ] == pytest.approx(
+        static_rear - outputs[0, bd.O_LOAD_TRANSFER], abs=1e-9
+    )
+    assert 0.0 < outputs[0, bd.O_REAR_FZ] < static_rear
+
+
+def test_pitch_limit_of_table_2_3(models):
+    # g (1 - lambda) L / h_G = 9.8 * 0.625 * 1.2 / 1.0 (issue 11)
+    assert models.bike.pitch_limit_mps2 == pytest.approx(7.35, abs=1e-12)
+
+
 def test_free_rolling_keeps_speed(models):
     run = brake(models, 'wet', lever_pressure_bar=0.0, max_duration_s=2.0)
     assert not run.stopped and run.steps == 2000

@@ -2,6 +2,8 @@
 
 On wet, ABS on (the shipped gain table) keeps the slip away from -1 and stops shorter than ABS off,
 which locks the wheel; on dry at 70 bar the controller never releases (thesis section 3.3.1).
+Thesis comparison: the ideal wheel-speed sensor the round-1 gains were tuned with (the tone wheel
+is the default).
 """
 
 import numpy as np
@@ -20,7 +22,9 @@ def default_scenario():
 
 def run(scenario, controller, tmp_path):
     return run_graph_episode(
-        EpisodeRequest(scenario, controller=controller, log_dir=tmp_path / controller)
+        EpisodeRequest(
+            scenario, controller=controller, log_dir=tmp_path / controller, sensor_mode='ideal'
+        )
     )
 
 

@@ -55,7 +55,11 @@ from ebike_abs_plant.plant_node import (
     stream_qos,
 )
 from ebike_abs_plant.valve_actuator_node import ValveActuatorNode
-from ebike_abs_plant.wheel_speed_sensor import initial_sensor_state, sample_sensor
+from ebike_abs_plant.wheel_speed_sensor import (
+    initial_sensor_state,
+    rear_sensor_seed,
+    sample_sensor,
+)
 from ebike_abs_plant.wheel_speed_sensor_node import WheelSpeedSensorNode
 from ros_helpers import assert_messages_equal, private_context, spin_until, wait_for_match
 
@@ -404,7 +408,7 @@ class SensorPeer:
 
 
 def test_sensor_is_idempotent_and_resets(ros_context, ros_executor, make_node, add_node):
-    settings = {'mode': 'tone_wheel', 'edge_timer_resolution_s': 1e-6}
+    settings = {'mode': 'tone_wheel', 'edge_timer_resolution_s': 1e-6, 'edge_jitter_s': 0.0}
     peer = SensorPeer(make_node, ros_executor)
     sensor = add_node(
         WheelSpeedSensorNode(context=ros_context, parameter_overrides=overrides(**settings))
@@ -480,13 +484,92 @@ def test_stream_qos():
 
 
 def test_ideal_sensor_reports_the_true_speed(ros_context, ros_executor, make_node, add_node):
+    # thesis comparison mode (the default is the tone wheel)
     peer = SensorPeer(make_node, ros_executor)
-    add_node(WheelSpeedSensorNode(context=ros_context))
+    add_node(WheelSpeedSensorNode(context=ros_context, parameter_overrides=overrides(mode='ideal')))
     assert wait_for_match(ros_executor, peer.states)
     reply = peer.send(0, 17.25, 0.0)
     assert reply.valid and reply.wheel_speed_radps == 17.25
     assert reply.teeth_per_revolution == 0 and reply.edge_count == 0
     assert stamp_seconds(reply.header.stamp) == 0.0
+
+
+def test_rear_sample_is_published_before_the_front_one(
+    ros_context, ros_executor, make_node, add_node
+):
+    # default settings: tone wheels (48 teeth, edge jitter) on both wheels, rear sensor on
+    node = make_node('two_wheel_peer')
+    arrivals: list[tuple[str, WheelSpeed, int]] = []
+    for topic in ('wheel/speed', 'rear_wheel/speed'):
+        node.create_subscription(
+            WheelSpeed,
+            topic,
+            lambda message, info, topic=topic: arrivals.append(
+                (topic, message, info['source_timestamp'])
+            ),
+            qos_profile_sensor_data,
+        )
+    states = node.create_publisher(PlantState, 'plant/state', qos_profile_sensor_data)
+    sensor = add_node(WheelSpeedSensorNode(context=ros_context))
+    assert sensor.sensor.mode == 'tone_wheel' and sensor.sensor.edge_jitter_s > 0.0
+    assert wait_for_match(ros_executor, states)
+    front_radps, rear_radps = 25.0, 19.0  # a braked front wheel, the rear at the bike's speed
+    for step in range(60):
+        state = PlantState(
+            step=step,
+            wheel_speed_radps=front_radps,
+            wheel_angle_rad=front_radps * step * PERIOD_S,
+            rear_wheel_speed_radps=rear_radps,
+            rear_wheel_angle_rad=rear_radps * step * PERIOD_S,
+        )
+        state.header.stamp = seconds_stamp(step * PERIOD_S)
+        count = len(arrivals)
+        request(
+            ros_executor,
+            lambda state=state: states.publish(state),
+            lambda count=count, step=step: (
+                sum(1 for _, message, _ in arrivals[count:] if message.step == step) >= 2
+            ),
+            f'plant state {step}',
+        )
+    by_step: dict[int, dict[str, tuple[WheelSpeed, int]]] = {}
+    for topic, message, source_ns in arrivals:
+        by_step.setdefault(message.step, {}).setdefault(topic, (message, source_ns))
+    assert sorted(by_step) == list(range(60))
+    for step, pair in by_step.items():
+        (front, front_ns), (rear, rear_ns) = pair['wheel/speed'], pair['rear_wheel/speed']
+        assert rear_ns < front_ns, f'step {step}: rear_wheel/speed not published first'
+        assert rear.header.stamp == front.header.stamp == seconds_stamp(step * PERIOD_S)
+        assert rear.teeth_per_revolution == front.teeth_per_revolution == 48
+    last_front, _ = by_step[59]['wheel/speed']
+    last_rear, _ = by_step[59]['rear_wheel/speed']
+    assert last_front.valid and last_rear.valid
+    assert last_front.wheel_speed_radps == pytest.approx(front_radps, rel=0.01)
+    assert last_rear.wheel_speed_radps == pytest.approx(rear_radps, rel=0.01)
+    assert last_rear.edge_count < last_front.edge_count  # the rear turns slower
+    # the rear sensor has its own noise seed: the same kernel with the derived seed
+    rear_params = sensor.sensor.as_array(rear_sensor_seed(0))
+    rear_state = initial_sensor_state(1)
+    for k in range(60):
+        expected = sample_sensor(
+            0, rear_state, rear_radps, rear_radps * k * PERIOD_S, k * PERIOD_S, rear_params
+        )
+    assert last_rear.wheel_speed_radps == expected[0]
+
+
+def test_sensor_without_rear_publishes_only_the_front(ros_context, add_node):
+    sensor = add_node(
+        WheelSpeedSensorNode(context=ros_context, parameter_overrides=overrides(rear_sensor=False))
+    )
+    topics = {
+        name
+        for name, _ in sensor.get_publisher_names_and_types_by_node(
+            sensor.get_name(), sensor.get_namespace()
+        )
+    }
+    assert '/wheel/speed' in topics and '/rear_wheel/speed' not in topics
+    refused = sensor.set_parameters([Parameter('rear_sensor', value=True)])[0]
+    assert not refused.successful and 'read-only' in refused.reason
 
 
 # ---------------------------------------------------------------- valve_actuator
@@ -567,6 +650,15 @@ def test_plant_node_state_matches_the_core(ros_context, ros_executor, make_node,
         [state.speed_mps, state.relaxed_slip, state.caliper_pressure_bar],
         reference.state[0, [bd.S_SPEED, bd.S_RELAXED_SLIP, bd.S_PRESSURE]],
     )
+    # single-wheel model: the rear wheel rolls with the bike, quasi-static rear load, no pitch
+    rear_radius = models.bike.vehicle.rear_wheel_radius_m
+    assert state.rear_wheel_speed_radps == pytest.approx(state.speed_mps / rear_radius, rel=1e-12)
+    assert state.rear_wheel_angle_rad == pytest.approx(state.position_m / rear_radius, rel=1e-12)
+    assert state.rear_normal_force_n == pytest.approx(
+        models.bike.static_rear_load_n - state.load_transfer_n, abs=1e-9
+    )
+    assert state.peak_friction == pytest.approx(0.1, abs=1e-6)  # ice, table 2.2: D
+    assert state.pitch_angle_rad == 0.0 and state.rear_lift_m == 0.0 and not state.pitched_over
 
 
 # ---------------------------------------------------------------- executor

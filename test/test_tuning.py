@@ -8,14 +8,16 @@ import pytest
 
 from ebike_abs_controller.controller import load_controller_settings
 from ebike_abs_controller.gain_table import load_gain_table
+from ebike_abs_plant.wheel_speed_sensor import load_sensor_params
 from ebike_abs_tuner import simulate, tune
-from ebike_abs_tuner.batch_runner import BatchRunner
+from ebike_abs_tuner.batch_runner import BatchRunner, PlantModel
 from ebike_abs_tuner.tuning import CandidateFitness, load_tuning_config, tune_surface
 
 
 @pytest.fixture(scope='module')
 def runner() -> BatchRunner:
-    return BatchRunner()
+    # thesis comparison: the ideal sensor the round-1 gains were tuned with
+    return BatchRunner(PlantModel.load(sensor=load_sensor_params(mode='ideal')))
 
 
 def short_config(seed: int = 0):

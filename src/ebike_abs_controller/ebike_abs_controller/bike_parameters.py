@@ -29,6 +29,7 @@ class VehicleParams:
     cog_height_m: float = bounded(0.0)
     wheelbase_m: float = bounded(0.0, strict_min=True)
     wheel_radius_m: float = bounded(0.0, strict_min=True)
+    rear_wheel_radius_m: float = bounded(0.0, strict_min=True)
     wheel_inertia_kgm2: float = bounded(0.0, strict_min=True)
     rolling_torque_nm: float = bounded(0.0)
     axle_damping_nms: float = bounded(0.0)
@@ -69,6 +70,21 @@ class BrakeParams:
         )
 
 
+def pitch_limit_deceleration(
+    gravity_mps2: float, front_weight_fraction: float, wheelbase_m: float, cog_height_m: float
+) -> float:
+    """Deceleration [m/s^2, > 0] at which the rear normal load reaches zero: g (1 - lambda) L / h.
+
+    Moment balance about the front contact with the quasi-static load transfer of eq. 2.8: the
+    rear load ``m g (1 - lambda) - m a h / L`` is zero at ``a = g (1 - lambda) L / h`` (the centre
+    of mass lies ``(1 - lambda) L`` behind the front contact). Table 2.3: 7.35 m/s^2. Beyond it
+    the bike pitches forward about the front contact. Infinite for a zero centre-of-mass height.
+    """
+    if cog_height_m <= 0.0:
+        return math.inf
+    return gravity_mps2 * (1.0 - front_weight_fraction) * wheelbase_m / cog_height_m
+
+
 # indices into BikeParams.as_array()
 P_MASS = 0
 P_GRAVITY = 1
@@ -88,7 +104,8 @@ P_TYRE_STIFFNESS = 14
 P_RELAXATION = 15
 P_PRESSURE_RATE = 16
 P_TORQUE_PER_BAR = 17
-BIKE_PARAM_COUNT = 18
+P_REAR_RADIUS = 18
+BIKE_PARAM_COUNT = 19
 
 
 @dataclass(frozen=True)
@@ -104,6 +121,20 @@ class BikeParams:
         """Static front normal load F_z0 = m g lambda (eq. 2.7)."""
         v = self.vehicle
         return v.total_mass_kg * v.gravity_mps2 * v.front_weight_fraction
+
+    @property
+    def static_rear_load_n(self) -> float:
+        """Static rear normal load m g (1 - lambda)."""
+        v = self.vehicle
+        return v.total_mass_kg * v.gravity_mps2 * (1.0 - v.front_weight_fraction)
+
+    @property
+    def pitch_limit_mps2(self) -> float:
+        """Deceleration at which the rear wheel unloads: :func:`pitch_limit_deceleration`."""
+        v = self.vehicle
+        return pitch_limit_deceleration(
+            v.gravity_mps2, v.front_weight_fraction, v.wheelbase_m, v.cog_height_m
+        )
 
     def as_array(self) -> np.ndarray:
         """Parameters as the float64 vector of shape (BIKE_PARAM_COUNT,) the kernels read."""
@@ -127,6 +158,7 @@ class BikeParams:
         values[P_RELAXATION] = s.relaxation_length_m
         values[P_PRESSURE_RATE] = b.pressure_rate_barps
         values[P_TORQUE_PER_BAR] = b.torque_per_bar_nm
+        values[P_REAR_RADIUS] = v.rear_wheel_radius_m
         return values
 
 

@@ -2,10 +2,16 @@
 
 State (eq. 2.1), one row per episode, columns ``S_*``::
 
-    x, v_x, omega, z_s, z_u, v_s, v_u, kappa (relaxed slip), P_caliper, wheel angle
+    x, v_x, omega, z_s, z_u, v_s, v_u, kappa (relaxed slip), P_caliper, wheel angle,
+    rear wheel speed, rear wheel angle
 
 The wheel angle (the integral of omega) is not one of the thesis's 9 states; it is carried along
-because a tone-wheel sensor sees the wheel's angle, not its speed.
+because a tone-wheel sensor sees the wheel's angle, not its speed. The rear wheel is not in the
+thesis either: in this single-wheel model only the front brake acts and the rear wheel rolls with
+the bike, unbraked and without slip, so its speed is ``v_x / R_rear`` and its angle ``x / R_rear``
+(``rear_wheel_radius_m`` of ``config/bike.yaml``). Both only feed the rear wheel-speed sensor;
+nothing in the front-wheel dynamics reads them. The rear normal load (output ``O_REAR_FZ``) is the
+quasi-static ``m g (1 - lambda) - dF_z`` of eq. 2.8, floored at 0.
 
 Sign convention (the thesis mixes signs; this is the one used throughout the project):
 
@@ -50,10 +56,12 @@ from ebike_abs_controller.bike_parameters import (
     P_AXLE_DAMPING,
     P_COG_HEIGHT,
     P_DAMPING,
+    P_GRAVITY,
     P_INERTIA,
     P_MASS,
     P_PRESSURE_RATE,
     P_RADIUS,
+    P_REAR_RADIUS,
     P_RELAXATION,
     P_ROLLING_TORQUE,
     P_SMOOTHING,
@@ -81,7 +89,9 @@ S_UNSPRUNG_V = 6
 S_RELAXED_SLIP = 7
 S_PRESSURE = 8
 S_WHEEL_ANGLE = 9
-STATE_COUNT = 10
+S_REAR_WHEEL_SPEED = 10
+S_REAR_WHEEL_ANGLE = 11
+STATE_COUNT = 12
 
 # derived-output columns
 O_KINEMATIC_SLIP = 0
@@ -91,24 +101,30 @@ O_LOAD_TRANSFER = 3
 O_TORQUE = 4
 O_ROAD_HEIGHT = 5
 O_ACCELERATION = 6
-OUTPUT_COUNT = 7
+O_REAR_FZ = 7
+OUTPUT_COUNT = 8
 
 SPEED_FLOOR_MPS = 0.1  # denominators of slip and tau never go below this
 
 
 def initial_state(
-    speeds_mps: np.ndarray, wheel_radius_m: float, road_height_m: np.ndarray | None = None
+    speeds_mps: np.ndarray,
+    wheel_radius_m: float,
+    road_height_m: np.ndarray | None = None,
+    rear_wheel_radius_m: float | None = None,
 ) -> np.ndarray:
     """State of shape (N, STATE_COUNT): free rolling at ``speeds_mps`` (N,), no pressure.
 
     The suspension starts at rest on the road: both masses sit ``road_height_m`` (N,) (the road
     height at x = 0, default 0) above their flat-road equilibrium, so the tyre starts with its
-    static load m g lambda.
+    static load m g lambda. Both wheels roll freely (rear radius default: the front's).
     """
     speeds = np.asarray(speeds_mps, dtype=float).reshape(-1)
+    rear_radius = wheel_radius_m if rear_wheel_radius_m is None else rear_wheel_radius_m
     state = np.zeros((speeds.size, STATE_COUNT))
     state[:, S_SPEED] = speeds
     state[:, S_WHEEL_SPEED] = speeds / wheel_radius_m
+    state[:, S_REAR_WHEEL_SPEED] = speeds / rear_radius
     if road_height_m is not None:
         state[:, S_SPRUNG_Z] = road_height_m
         state[:, S_UNSPRUNG_Z] = road_height_m
@@ -196,6 +212,8 @@ def state_derivative(
     else:
         derivative[S_PRESSURE] = 0.0
     derivative[S_WHEEL_ANGLE] = omega
+    derivative[S_REAR_WHEEL_SPEED] = accel / params[P_REAR_RADIUS]
+    derivative[S_REAR_WHEEL_ANGLE] = speed / params[P_REAR_RADIUS]
 
     tyre_slope = max(friction_slope(relaxed, tyre), 0.0) * fz * radius * radius / slip_speed
     stiffness = (
@@ -244,6 +262,9 @@ def _substep(
     state_row[S_RELAXED_SLIP] = target + (relaxed - target) * decay
     state_row[S_SPEED] = new_speed
     state_row[S_WHEEL_SPEED] = new_omega
+    # rear wheel: rolls with the bike (single-wheel model, unbraked, no slip)
+    state_row[S_REAR_WHEEL_SPEED] = new_speed / p[P_REAR_RADIUS]
+    state_row[S_REAR_WHEEL_ANGLE] = state_row[S_POSITION] / p[P_REAR_RADIUS]
     state_row[S_PRESSURE] = caliper_pressure_step(
         state_row[S_PRESSURE], lever_bar, hold_open, release_open, p[P_PRESSURE_RATE], h
     )
@@ -266,6 +287,9 @@ def update_outputs(i, state, outputs, tyres, road_profiles, road_spacing_m, para
     outputs[i, O_TORQUE] = params[P_TORQUE_PER_BAR] * row[S_PRESSURE]
     outputs[i, O_ROAD_HEIGHT] = road
     outputs[i, O_ACCELERATION] = derivative[S_SPEED]
+    outputs[i, O_REAR_FZ] = max(
+        0.0, params[P_MASS] * params[P_GRAVITY] - params[P_STATIC_LOAD] - load_transfer
+    )
 
 
 @njit

@@ -239,7 +239,9 @@ class PlantEpisode:
         self.hold_valve_open = True
         self.release_valve_open = False
         self._params = models.bike.as_array()
-        self._tyres = tyre_for_surface(scenario.surface, models.tyres).as_array()[None, :]
+        tyre = tyre_for_surface(scenario.surface, models.tyres)
+        self._tyres = tyre.as_array()[None, :]
+        self.peak_friction = abs(tyre.peak()[1])
         self._road_spacing_m = models.road.spacing_m
         self._profiles = generate_profile(
             scenario.road_class, scenario.seed, models.road, models.road_psd_m3
@@ -248,6 +250,7 @@ class PlantEpisode:
             np.array([scenario.initial_speed_mps]),
             models.bike.vehicle.wheel_radius_m,
             road_height_m=self._profiles[:, 0],
+            rear_wheel_radius_m=models.bike.vehicle.rear_wheel_radius_m,
         )
         self.outputs = np.zeros((1, bd.OUTPUT_COUNT))
         bd.update_outputs(
@@ -309,7 +312,7 @@ class PlantEpisode:
         self.step += 1
 
     def message(self, stamp: Time) -> PlantState:
-        """The current state (the 9 states of eq. 2.1 and the derived signals) as a PlantState.
+        """The current state (the 9 states of eq. 2.1, the rear wheel and the derived signals).
 
         Parameters
         ----------
@@ -341,6 +344,15 @@ class PlantEpisode:
             hold_valve_open=self.hold_valve_open,
             release_valve_open=self.release_valve_open,
             finished=self.finished,
+            # single-wheel model: the rear wheel rolls with the bike, the bike does not pitch
+            rear_wheel_speed_radps=float(state[bd.S_REAR_WHEEL_SPEED]),
+            rear_wheel_angle_rad=float(state[bd.S_REAR_WHEEL_ANGLE]),
+            rear_normal_force_n=float(outputs[bd.O_REAR_FZ]),
+            pitch_angle_rad=0.0,
+            pitch_rate_radps=0.0,
+            rear_lift_m=0.0,
+            pitched_over=False,
+            peak_friction=float(self.peak_friction),
         )
 
 

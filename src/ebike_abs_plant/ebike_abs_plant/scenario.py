@@ -2,7 +2,8 @@
 
 A scenario fixes the surface, the road, the rider's lever input and when the episode ends. The
 lever pressure is a ramp from 0 to ``lever_pressure_bar`` over ``lever_rise_time_s`` (a step when
-0, as in the thesis) applied at t = 0.
+0, as in the thesis) applied at t = 0. ``rear_sensor`` says whether the bike has a rear
+wheel-speed sensor (False: the controller gets no rear stream).
 """
 
 from __future__ import annotations
@@ -38,6 +39,7 @@ class Scenario:
     lever_rise_time_s: float = bounded(0.0, 10.0)
     stop_speed_kmh: float = bounded(0.0, 120.0)
     max_duration_s: float = bounded(0.0, 600.0, strict_min=True)
+    rear_sensor: bool = True
 
     def __post_init__(self) -> None:
         check_ranges(self)

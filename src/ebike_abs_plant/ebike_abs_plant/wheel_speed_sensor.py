@@ -17,7 +17,12 @@ Two modes (``config/sensor.yaml``):
 
 Both modes can delay their output by ``latency_s`` (rounded to whole sample periods).
 The noise is a deterministic function of (seed, sample or edge index), so a batch of episodes and
-a single node produce the same measurement for the same seed.
+a single node produce the same measurement for the same seed. The tone wheel is the default
+(``config/sensor.yaml``); ``ideal`` is the thesis-comparison mode.
+
+Front and rear wheel each have a sensor of these settings with their own state; the rear one's
+noise seed is :func:`rear_sensor_seed` of the episode's seed, so that the two wheels' edge noise
+is independent and still reproducible.
 State of episode i: one row of shape (SENSOR_STATE_COUNT,), columns ``W_*``.
 """
 
@@ -112,6 +117,15 @@ def load_sensor_params(path: str | Path | None = None, **overrides) -> SensorPar
     data = load_yaml(path)
     data.update(overrides)
     return from_mapping(SensorParams, data, str(path))
+
+
+def rear_sensor_seed(seed: int) -> int:
+    """Noise seed of the rear wheel's sensor, derived from the episode (front sensor) seed.
+
+    An odd multiplier and an offset mix the seed (mod 2^31), so the rear noise of seed ``s`` is
+    not the front noise of a nearby seed; the batch runner and the sensor node both use this.
+    """
+    return (int(seed) * 2654435761 + 0x5EED) % 2**31
 
 
 def initial_sensor_state(count: int) -> np.ndarray:

@@ -3,7 +3,10 @@
 Per control period ``k`` (time ``t_k = k T``) every episode does, in this order, exactly what the
 node graph does in lock-step:
 
-1. the wheel-speed sensor samples plant state k (:func:`wheel_speed_sensor.sample_sensor`);
+1. the rear wheel-speed sensor, then the front one, sample plant state k
+   (:func:`wheel_speed_sensor.sample_sensor`; the rear sensor has its own state and the seed
+   :func:`wheel_speed_sensor.rear_sensor_seed`; a scenario with ``rear_sensor`` False passes the
+   controller a rear record with ``present`` False);
 2. the controller turns the sample into a valve command (:func:`controller.controller_step`);
 3. the valve actuator updates the valve states at t_k (:func:`valve_timing.update_valves`);
 4. the plant advances from t_k to t_k+1 with those valve states and the lever pressure at t_k
@@ -55,6 +58,7 @@ from ebike_abs_plant.wheel_speed_sensor import (
     fill_sample,
     initial_sensor_state,
     load_sensor_params,
+    rear_sensor_seed,
     sample_sensor,
 )
 
@@ -84,6 +88,8 @@ TRACE_CHANNELS = (
     'speed_mps',
     'wheel_speed_radps',
     'measured_wheel_speed_radps',
+    'rear_wheel_speed_radps',
+    'measured_rear_wheel_speed_radps',
     'relaxed_slip',
     'kinematic_slip',
     'caliper_pressure_bar',
@@ -233,13 +239,22 @@ class BatchRunner:
         tyres = np.stack([tyre_for_surface(s.surface, model.tyres).as_array() for s in scenarios])
         roads = np.stack([self._profile(s) for s in scenarios])
         speeds = np.array([s.initial_speed_mps for s in scenarios])
-        state = bd.initial_state(speeds, radius, road_height_m=roads[:, 0])
+        state = bd.initial_state(
+            speeds,
+            radius,
+            road_height_m=roads[:, 0],
+            rear_wheel_radius_m=model.bike.vehicle.rear_wheel_radius_m,
+        )
         outputs = np.zeros((count, bd.OUTPUT_COUNT))
         substeps = np.array(
             [model.simulation.substeps(s.surface) * substeps_scale for s in scenarios],
             dtype=np.int64,
         )
         sensor_params = np.stack([model.sensor.as_array(seed=s.seed) for s in scenarios])
+        rear_sensor_params = np.stack(
+            [model.sensor.as_array(seed=rear_sensor_seed(s.seed)) for s in scenarios]
+        )
+        rear_present = np.array([s.rear_sensor for s in scenarios], dtype=np.bool_)
         controller_params = np.stack([c.as_array() for c in controllers])
         max_steps = np.array(
             [
@@ -271,6 +286,7 @@ class BatchRunner:
             state,
             outputs,
             initial_sensor_state(count),
+            initial_sensor_state(count),
             empty_samples(count),
             empty_samples(count),
             initial_controller_state(count),
@@ -280,6 +296,8 @@ class BatchRunner:
             model.road_settings.spacing_m,
             model.bike.as_array(),
             sensor_params,
+            rear_sensor_params,
+            rear_present,
             controller_params,
             model.valves.as_array(),
             scenario_values,
@@ -315,6 +333,7 @@ def _run_batch(
     state,
     outputs,
     sensor_state,
+    rear_sensor_state,
     front_samples,
     rear_samples,
     controller_state,
@@ -324,6 +343,8 @@ def _run_batch(
     spacing,
     bike_params,
     sensor_params,
+    rear_sensor_params,
+    rear_present,
     controller_params,
     valve_params,
     scenario_values,
@@ -342,6 +363,7 @@ def _run_batch(
             state,
             outputs,
             sensor_state,
+            rear_sensor_state,
             front_samples,
             rear_samples,
             controller_state,
@@ -351,6 +373,8 @@ def _run_batch(
             spacing,
             bike_params,
             sensor_params,
+            rear_sensor_params,
+            rear_present,
             controller_params,
             valve_params,
             scenario_values,
@@ -371,6 +395,7 @@ def _run_episode(
     state,
     outputs,
     sensor_state,
+    rear_sensor_state,
     front_samples,
     rear_samples,
     controller_state,
@@ -380,6 +405,8 @@ def _run_episode(
     spacing,
     bike_params,
     sensor_params,
+    rear_sensor_params,
+    rear_present,
     controller_params,
     valve_params,
     scenario_values,
@@ -410,6 +437,23 @@ def _run_episode(
     cut = False
     for k in range(max_steps[i]):
         time_s = k * period
+        rear_measured = np.nan
+        if rear_present[i]:
+            rear_measured, rear_valid = sample_sensor(
+                i,
+                rear_sensor_state,
+                row[bd.S_REAR_WHEEL_SPEED],
+                row[bd.S_REAR_WHEEL_ANGLE],
+                time_s,
+                rear_sensor_params[i],
+            )
+            fill_sample(
+                rear_samples[i],
+                rear_sensor_state[i],
+                rear_measured,
+                rear_valid,
+                rear_sensor_params[i],
+            )
         measured, valid = sample_sensor(
             i,
             sensor_state,
@@ -442,6 +486,7 @@ def _run_episode(
                 row,
                 outputs[i],
                 measured,
+                rear_measured,
                 lever,
                 command,
                 hold_open,
@@ -502,7 +547,18 @@ def _run_episode(
 
 @njit
 def _record(
-    traces, i, k, time_s, row, output_row, measured, lever, command, hold_open, release_open
+    traces,
+    i,
+    k,
+    time_s,
+    row,
+    output_row,
+    measured,
+    rear_measured,
+    lever,
+    command,
+    hold_open,
+    release_open,
 ):
     trace = traces[i, k]
     trace[0] = time_s
@@ -510,12 +566,14 @@ def _record(
     trace[2] = row[bd.S_SPEED]
     trace[3] = row[bd.S_WHEEL_SPEED]
     trace[4] = measured
-    trace[5] = row[bd.S_RELAXED_SLIP]
-    trace[6] = output_row[bd.O_KINEMATIC_SLIP]
-    trace[7] = row[bd.S_PRESSURE]
-    trace[8] = lever
-    trace[9] = output_row[bd.O_FX]
-    trace[10] = output_row[bd.O_FZ]
-    trace[11] = command
-    trace[12] = 1.0 if hold_open else 0.0
-    trace[13] = 1.0 if release_open else 0.0
+    trace[5] = row[bd.S_REAR_WHEEL_SPEED]
+    trace[6] = rear_measured
+    trace[7] = row[bd.S_RELAXED_SLIP]
+    trace[8] = output_row[bd.O_KINEMATIC_SLIP]
+    trace[9] = row[bd.S_PRESSURE]
+    trace[10] = lever
+    trace[11] = output_row[bd.O_FX]
+    trace[12] = output_row[bd.O_FZ]
+    trace[13] = command
+    trace[14] = 1.0 if hold_open else 0.0
+    trace[15] = 1.0 if release_open else 0.0

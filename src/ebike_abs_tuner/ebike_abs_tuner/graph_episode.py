@@ -60,6 +60,7 @@ from ebike_abs_controller.config import ConfigError, config_path
 from ebike_abs_controller.node_params import STREAM_DEPTH
 from ebike_abs_msgs.msg import PlantState, ValveCommand
 from ebike_abs_plant.scenario import Scenario
+from ebike_abs_plant.wheel_speed_sensor import MODES as SENSOR_MODES
 from ebike_abs_tuner.kpis import APPLY, DEFAULT_WINDOW_S, compute_kpis
 
 PLANT_PACKAGE = 'ebike_abs_plant'
@@ -71,6 +72,7 @@ GAIN_NAMES = ('k1_mps2', 'k2_per_s', 'k3_mps2', 'k5_mps2', 'release_delay_s')
 
 STATE_TOPIC = 'plant/state'
 SPEED_TOPIC = 'wheel/speed'
+REAR_SPEED_TOPIC = 'rear_wheel/speed'  # published before wheel/speed by the same sensor node
 COMMAND_TOPIC = 'abs/valve_command'
 VALVE_TOPIC = 'abs/valve_state'
 STATUS_TOPIC = 'abs/status'
@@ -80,7 +82,15 @@ DIAGNOSTICS_TOPIC = 'diagnostics'  # /diagnostics, remapped likewise
 #: the same stamps; ``ros2 bag play --clock`` makes one), /diagnostics (the status again, as text)
 #: or brake/lever_pressure (no publisher: the lever input is the scenario's); fewer messages per
 #: period keep the recorder from falling behind on a loaded machine.
-RECORDED_TOPICS = (STATE_TOPIC, SPEED_TOPIC, COMMAND_TOPIC, VALVE_TOPIC, STATUS_TOPIC)
+#: rear_wheel/speed only when the scenario has a rear sensor.
+RECORDED_TOPICS = (
+    STATE_TOPIC,
+    REAR_SPEED_TOPIC,
+    SPEED_TOPIC,
+    COMMAND_TOPIC,
+    VALVE_TOPIC,
+    STATUS_TOPIC,
+)
 
 TRACE_FIELDS = (
     'step',
@@ -202,6 +212,9 @@ class EpisodeRequest:
         Overall wall-clock bound; None: ``startup_timeout_s + 30 s + 20 * max_duration_s``.
     namespace : str or None
         ROS namespace of the episode (``/name``); None: a unique one.
+    sensor_mode : str or None
+        Wheel-speed sensor mode of both wheels (``tone_wheel``, or ``ideal`` for a thesis
+        comparison); None: ``config/sensor.yaml`` (the tone wheel).
     """
 
     scenario: Scenario
@@ -214,8 +227,13 @@ class EpisodeRequest:
     lockstep_timeout_s: float = 10.0
     wall_timeout_s: float | None = None
     namespace: str | None = None
+    sensor_mode: str | None = None
 
     def __post_init__(self) -> None:
+        if self.sensor_mode is not None and self.sensor_mode not in SENSOR_MODES:
+            raise ConfigError(
+                f'unknown sensor mode {self.sensor_mode!r}; known: {list(SENSOR_MODES)}'
+            )
         if self.controller not in CONTROLLERS:
             raise ConfigError(f'unknown controller {self.controller!r}; known: {list(CONTROLLERS)}')
         for name, value in self.gains.items():
@@ -409,10 +427,17 @@ def episode_launches(
         PLANT_PACKAGE,
         'wheel_speed_sensor',
         'wheel_speed_sensor',
-        {'seed': int(scenario.seed)},
+        {
+            'seed': int(scenario.seed),
+            'rear_sensor': bool(scenario.rear_sensor),
+            **({'mode': request.sensor_mode} if request.sensor_mode is not None else {}),
+        },
         config_path(PLANT_PACKAGE, 'wheel_speed_sensor.params.yaml'),
         subscribes=(STATE_TOPIC,),
-        publishes=(SPEED_TOPIC,),
+        publishes=(REAR_SPEED_TOPIC, SPEED_TOPIC) if scenario.rear_sensor else (SPEED_TOPIC,),
+    )
+    recorded = tuple(
+        topic for topic in RECORDED_TOPICS if scenario.rear_sensor or topic != REAR_SPEED_TOPIC
     )
     actuator = NodeLaunch(
         PLANT_PACKAGE,
@@ -443,8 +468,8 @@ def episode_launches(
                 TUNER_PACKAGE,
                 'recorder',
                 'recorder',
-                {'output_path': str(request.bag_path), 'topics': RECORDED_TOPICS},
-                subscribes=RECORDED_TOPICS,
+                {'output_path': str(request.bag_path), 'topics': recorded},
+                subscribes=recorded,
             )
         )
     return launches

@@ -24,9 +24,15 @@ from ebike_abs_controller.controller import (
 )
 from ebike_abs_controller.wheel_sample import empty_samples
 from ebike_abs_plant import bike_dynamics as bd
+from ebike_abs_plant.road_surface import segment_table
 from ebike_abs_plant.scenario import lever_pressure_at
 from ebike_abs_plant.valve_timing import initial_valve_state, update_valves
-from ebike_abs_plant.wheel_speed_sensor import fill_sample, initial_sensor_state, sample_sensor
+from ebike_abs_plant.wheel_speed_sensor import (
+    fill_sample,
+    initial_sensor_state,
+    rear_sensor_seed,
+    sample_sensor,
+)
 from ebike_abs_tuner.batch_runner import BatchRunner, _run_episode
 from ebike_abs_tuner.tuning import load_tuning_config, tune_surface
 
@@ -61,10 +67,13 @@ def python_loop(runner: BatchRunner, scenario, controller) -> float:
     result = runner.run([scenario], [controller])  # reference, and warms the kernels
     roads = model.road_profile(scenario)[None, :]
     state = bd.initial_state(
-        np.array([scenario.initial_speed_mps]), model.bike.vehicle.wheel_radius_m, roads[:, 0]
+        np.array([scenario.initial_speed_mps]),
+        model.bike.vehicle.wheel_radius_m,
+        roads[:, 0],
+        model.bike.vehicle.rear_wheel_radius_m,
     )
     outputs = np.zeros((1, bd.OUTPUT_COUNT))
-    tyres = model.tyres[scenario.surface].as_array()[None, :]
+    tyres = segment_table([(scenario.surface, scenario.mu_jumps)], model.tyres)
     bike = model.bike.as_array()
     bd.update_outputs(0, state, outputs, tyres, roads, model.road_settings.spacing_m, bike)
     kpis = np.zeros_like(result.kpis)
@@ -72,6 +81,7 @@ def python_loop(runner: BatchRunner, scenario, controller) -> float:
         0,
         state,
         outputs,
+        initial_sensor_state(1),
         initial_sensor_state(1),
         empty_samples(1),
         empty_samples(1),
@@ -82,6 +92,8 @@ def python_loop(runner: BatchRunner, scenario, controller) -> float:
         model.road_settings.spacing_m,
         bike,
         model.sensor.as_array(seed=scenario.seed)[None, :],
+        model.sensor.as_array(seed=rear_sensor_seed(scenario.seed))[None, :],
+        np.array([scenario.rear_sensor]),
         controller.as_array()[None, :],
         model.valves.as_array(),
         np.array(
@@ -95,7 +107,7 @@ def python_loop(runner: BatchRunner, scenario, controller) -> float:
             ]
         ),
         np.array([int(scenario.max_duration_s / model.simulation.control_period_s)]),
-        np.array([model.simulation.substeps(scenario.surface)]),
+        np.array([model.simulation.substeps_for(scenario)]),
         model.simulation.control_period_s,
         np.inf,
         np.inf,

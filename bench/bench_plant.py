@@ -37,6 +37,7 @@ from ebike_abs_controller.tyre import SURFACES, load_tyre_table
 from ebike_abs_msgs.msg import PlantState, ValveCommand, WheelSpeed
 from ebike_abs_plant import bike_dynamics as bd
 from ebike_abs_plant.road import generate_profile, load_road_config
+from ebike_abs_plant.road_surface import segment_table
 from ebike_abs_plant.scenario import KMH_PER_MPS, lever_pressure_at, load_simulation_settings
 
 os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
@@ -57,7 +58,7 @@ def stop_distances(surface: str, count: int, substeps: int, road_class: str = 'A
         np.full(count, scenario.initial_speed_mps), BIKE.vehicle.wheel_radius_m, roads[:, 0]
     )
     outputs = np.zeros((count, bd.OUTPUT_COUNT))
-    tyres = np.tile(TYRES[surface].as_array(), (count, 1))
+    tyres = segment_table([(surface, ())] * count, TYRES)
     params = BIKE.as_array()
     hold, release = np.ones(count, dtype=bool), np.zeros(count, dtype=bool)
     active = np.ones(count, dtype=bool)

@@ -157,3 +157,29 @@ def test_rear_sensor_seed_is_derived_and_deterministic():
     assert seeds == [rear_sensor_seed(seed) for seed in range(100)]
     assert len(set(seeds)) == 100 and not set(seeds) & set(range(100))
     assert all(0 <= seed < 2**31 for seed in seeds)
+
+
+def test_mu_jump_changes_the_tyre_under_the_front_contact(runner):
+    default = runner.model.simulation.default_scenario.with_changes(road_class='flat')
+    wet = default.with_changes(surface='wet')
+    wet_ice = wet.with_changes(mu_jumps=((2.0, 'ice'),))
+    ice_wet = default.with_changes(surface='ice', mu_jumps=((2.0, 'wet'),))
+    none = load_controller_settings(surface='wet').controller_params('none')
+    result = runner.run([wet, wet_ice, ice_wet], [none], record=True)
+    plain, down, up = (result.trace(i) for i in range(3))
+    # the peak friction under the front tyre steps at 2 m (table 2.2: wet 0.82, ice 0.1)
+    for trace, before, after in ((down, 0.82, 0.1), (up, 0.1, 0.82)):
+        on_first = trace['position_m'] < 2.0
+        assert on_first.any() and (~on_first).any()
+        assert trace['peak_friction'][on_first] == pytest.approx(before, abs=1e-6)
+        assert trace['peak_friction'][~on_first] == pytest.approx(after, abs=1e-6)
+    # before the jump the wet->ice run is the wet run, bit for bit (same substeps)
+    before = int(np.sum(down['position_m'] < 2.0))
+    np.testing.assert_array_equal(down['speed_mps'][:before], plain['speed_mps'][:before])
+    # after it the force collapses to ice's (a locked wheel: |Fx| <= 0.1 Fz) and the stop is longer
+    late = down['position_m'] > 2.2
+    assert np.all(np.abs(down['longitudinal_force_n'][late]) <= 0.1 * down['normal_force_n'][late])
+    assert result.braking_distance_m[1] > 2.0 * result.braking_distance_m[0]
+    # ice -> wet: slow on the ice, then the wet road's grip
+    decel = -np.gradient(up['speed_mps'], up['time_s'])
+    assert decel[up['position_m'] < 1.9].max() < 1.0 < decel[up['position_m'] > 2.3].mean()

@@ -23,6 +23,7 @@ from ebike_abs_controller.tyre import SURFACES, TyreCoefficients, load_tyre_tabl
 from ebike_abs_plant import bike_dynamics as bd
 from ebike_abs_plant import valve_timing as vt
 from ebike_abs_plant.road import RoadSettings, generate_profile, load_road_config
+from ebike_abs_plant.road_surface import segment_table
 from ebike_abs_plant.scenario import (
     KMH_PER_MPS,
     SimulationSettings,
@@ -95,7 +96,7 @@ def brake(
     period = models.simulation.control_period_s
     substeps = substeps or models.simulation.substeps(surface)
     profile = generate_profile(road_class, seed, models.road, models.road_psd_m3)[None, :]
-    tyre = models.tyres[surface].as_array()[None, :]
+    tyre = segment_table([(surface, ())], models.tyres)
     params = models.bike.as_array()
     state = bd.initial_state(
         np.array([initial_speed_kmh / KMH_PER_MPS]),
@@ -237,7 +238,7 @@ def test_rear_wheel_rolls_with_the_bike_in_the_single_wheel_model(models):
     vehicle, params = models.bike.vehicle, models.bike.as_array()
     assert vehicle.rear_wheel_radius_m == vehicle.wheel_radius_m  # config default: the front's
     profile = np.zeros((1, 8))
-    tyre = models.tyres['wet'].as_array()[None, :]
+    tyre = segment_table([('wet', ())], models.tyres)
     state = bd.initial_state(
         np.array([10.0]), vehicle.wheel_radius_m, rear_wheel_radius_m=vehicle.rear_wheel_radius_m
     )

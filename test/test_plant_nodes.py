@@ -130,6 +130,7 @@ def test_stamps_round_trip():
         (PlantNode, {'seed': -1}, r'seed = -1 is out of its range \[0, 2147483647\]'),
         (PlantNode, {'retransmit_period_s': 0.0}, r'retransmit_period_s = 0.0 is out of'),
         (PlantNode, {'stop_speed_kmh': 30.0}, r'stop_speed_kmh 30.0 must be below'),
+        (PlantNode, {'mu_jumps': '3.0:ice,1.0:wet'}, r'mu jump at 1.0 m: positions must increase'),
         (PlantNode, {'mode': 'realtime', 'use_sim_time': True}, r'use_sim_time false'),
         (WheelSpeedSensorNode, {'teeth_per_revolution': 0}, r'teeth_per_revolution = 0 is out'),
         (WheelSpeedSensorNode, {'mode': 'optical'}, r"mode = 'optical' is not one of"),
@@ -379,6 +380,22 @@ def test_plant_state_qos_changes_with_the_mode_between_episodes(ros_context, add
     reliable, best_effort = ReliabilityPolicy.RELIABLE, ReliabilityPolicy.BEST_EFFORT
     assert qos == [reliable, best_effort, reliable, best_effort]
     assert len(plant.get_publishers_info_by_topic('/plant/state')) == 1
+
+
+def test_plant_node_mu_jumps(ros_context, ros_executor, make_node, add_node):
+    peer = PlantPeer(make_node, ros_executor)
+    plant = add_node(
+        PlantNode(
+            context=ros_context,
+            parameter_overrides=overrides(surface='wet', road_class='flat', mu_jumps='0.05:ice'),
+        )
+    )
+    state = peer.wait_state(0)
+    assert plant.episode.scenario.mu_jumps == ((0.05, 'ice'),)
+    assert state.peak_friction == pytest.approx(0.82, abs=1e-6)
+    for step in range(10):  # 7 m/s: 7 mm per period, past 5 cm within 10 periods
+        state = peer.answer(step)
+    assert state.position_m > 0.05 and state.peak_friction == pytest.approx(0.1, abs=1e-6)
 
 
 # ---------------------------------------------------------------- wheel_speed_sensor

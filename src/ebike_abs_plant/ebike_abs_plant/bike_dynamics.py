@@ -77,6 +77,7 @@ from ebike_abs_controller.jit import njit
 from ebike_abs_controller.tyre import friction_coefficient, friction_slope
 from ebike_abs_plant.hydraulics import caliper_pressure_step
 from ebike_abs_plant.road import height_at
+from ebike_abs_plant.road_surface import segment_index
 
 # state columns
 S_POSITION = 0
@@ -102,7 +103,8 @@ O_TORQUE = 4
 O_ROAD_HEIGHT = 5
 O_ACCELERATION = 6
 O_REAR_FZ = 7
-OUTPUT_COUNT = 8
+O_PEAK_FRICTION = 8
+OUTPUT_COUNT = 9
 
 SPEED_FLOOR_MPS = 0.1  # denominators of slip and tau never go below this
 
@@ -226,9 +228,14 @@ def state_derivative(
 
 @njit
 def _substep(
-    state_row, lever_bar, hold_open, release_open, tyre, road_profile, spacing, p, h, derivative
+    state_row, lever_bar, hold_open, release_open, segments, road_profile, spacing, p, h, derivative
 ):
-    """Advance one episode by one integration step ``h`` (see the module docstring)."""
+    """Advance one episode by one integration step ``h`` (see the module docstring).
+
+    The tyre coefficients are those of the surface segment under the front contact at the start
+    of the step (:mod:`ebike_abs_plant.road_surface`).
+    """
+    tyre = segments[segment_index(segments, state_row[S_POSITION])].tyre
     speed = state_row[S_SPEED]
     omega = state_row[S_WHEEL_SPEED]
     relaxed = state_row[S_RELAXED_SLIP]
@@ -271,12 +278,16 @@ def _substep(
 
 
 @njit
-def update_outputs(i, state, outputs, tyres, road_profiles, road_spacing_m, params):
-    """Derived signals of episode ``i`` (columns ``O_*``) from its current state."""
+def update_outputs(i, state, outputs, surfaces, road_profiles, road_spacing_m, params):
+    """Derived signals of episode ``i`` (columns ``O_*``) from its current state.
+
+    ``surfaces`` is the (N, S) segment table of :mod:`ebike_abs_plant.road_surface`.
+    """
     derivative = np.empty(STATE_COUNT)
     row = state[i]
+    segment = surfaces[i][segment_index(surfaces[i], row[S_POSITION])]
     fx, fz, load_transfer, road, _ = state_derivative(
-        row, 0.0, False, False, tyres[i], road_profiles[i], road_spacing_m, params, derivative
+        row, 0.0, False, False, segment.tyre, road_profiles[i], road_spacing_m, params, derivative
     )
     outputs[i, O_KINEMATIC_SLIP] = kinematic_slip(
         row[S_WHEEL_SPEED], row[S_SPEED], params[P_RADIUS]
@@ -290,6 +301,7 @@ def update_outputs(i, state, outputs, tyres, road_profiles, road_spacing_m, para
     outputs[i, O_REAR_FZ] = max(
         0.0, params[P_MASS] * params[P_GRAVITY] - params[P_STATIC_LOAD] - load_transfer
     )
+    outputs[i, O_PEAK_FRICTION] = segment.peak_friction
 
 
 @njit
@@ -300,7 +312,7 @@ def advance_episode(
     lever_bar,
     hold_open,
     release_open,
-    tyres,
+    surfaces,
     road_profiles,
     spacing,
     params,
@@ -322,7 +334,7 @@ def advance_episode(
                 lever_bar,
                 hold_open,
                 release_open,
-                tyres[i],
+                surfaces[i],
                 road_profiles[i],
                 spacing,
                 params,
@@ -331,7 +343,7 @@ def advance_episode(
             )
             if row[S_SPEED] <= 0.0:
                 break
-    update_outputs(i, state, outputs, tyres, road_profiles, spacing, params)
+    update_outputs(i, state, outputs, surfaces, road_profiles, spacing, params)
 
 
 @njit
@@ -342,7 +354,7 @@ def advance(
     lever_bar,
     hold_open,
     release_open,
-    tyres,
+    surfaces,
     road_profiles,
     spacing,
     params,
@@ -357,7 +369,7 @@ def advance(
     outputs : (N, OUTPUT_COUNT) float64, updated in place
     active : (N,) bool, episodes to advance
     lever_bar, hold_open, release_open : (N,) lever pressure [bar] and valve states
-    tyres : (N, 4) Magic Formula coefficients (B, C, D, E) per episode
+    surfaces : (N, S) surface segments per episode (``road_surface.SURFACE_SEGMENT_DTYPE``)
     road_profiles : (N, M) road heights [m] every ``spacing`` metres
     params : (BIKE_PARAM_COUNT,) from :meth:`BikeParams.as_array`
     period_s : control period; substeps : integration steps per period
@@ -371,7 +383,7 @@ def advance(
                 lever_bar[i],
                 hold_open[i],
                 release_open[i],
-                tyres,
+                surfaces,
                 road_profiles,
                 spacing,
                 params,

@@ -90,7 +90,7 @@ from ebike_abs_controller.node_params import (
     run_node,
     stream_qos,
 )
-from ebike_abs_controller.tyre import SURFACES, TyreCoefficients, load_tyre_table, tyre_for_surface
+from ebike_abs_controller.tyre import SURFACES, TyreCoefficients, load_tyre_table
 from ebike_abs_msgs.msg import PlantState, ValveState
 from ebike_abs_plant import bike_dynamics as bd
 from ebike_abs_plant.road import (
@@ -100,6 +100,7 @@ from ebike_abs_plant.road import (
     generate_profile,
     load_road_config,
 )
+from ebike_abs_plant.road_surface import format_mu_jumps, parse_mu_jumps, segment_table
 from ebike_abs_plant.scenario import (
     KMH_PER_MPS,
     Scenario,
@@ -127,6 +128,11 @@ SCENARIO_DESCRIPTIONS = {
     'stop_speed_kmh': 'the episode ends at or below this speed, km/h (below initial_speed_kmh)',
     'max_duration_s': 'the episode ends at this simulated time, s (> 0)',
 }
+MU_JUMPS = 'mu_jumps'
+MU_JUMPS_DESCRIPTION = (
+    'surface changes along the road: comma-separated X_M:SURFACE (e.g. "2.0:ice,6.0:wet": ice '
+    'from 2 m, wet from 6 m; positions increasing, > 0); empty: the surface all the way'
+)
 RUN_SPECS = (
     ParameterSpec(
         'mode',
@@ -204,7 +210,10 @@ class PlantSettings:
     @classmethod
     def from_values(cls, values: Mapping[str, ParameterValue]) -> PlantSettings:
         """Build from parameter values, raising ConfigError naming a bad value."""
-        scenario = Scenario(**{name: values[name] for name in SCENARIO_DESCRIPTIONS})
+        scenario = Scenario(
+            **{name: values[name] for name in SCENARIO_DESCRIPTIONS},
+            mu_jumps=parse_mu_jumps(values[MU_JUMPS]),
+        )
         run = {spec.name: values[spec.name] for spec in RUN_SPECS}
         return cls(scenario=scenario, **run)
 
@@ -231,7 +240,7 @@ class PlantEpisode:
         self.scenario = scenario
         self.lever_target_bar = lever_target_bar
         self.period_s = models.simulation.control_period_s
-        self.substeps = models.simulation.substeps(scenario.surface)
+        self.substeps = models.simulation.substeps_for(scenario)
         self.step = 0
         # the batch runner's count: periods 0 .. max_steps - 1 are advanced at most
         self.max_steps = math.ceil(scenario.max_duration_s / self.period_s - 1e-9)
@@ -239,9 +248,7 @@ class PlantEpisode:
         self.hold_valve_open = True
         self.release_valve_open = False
         self._params = models.bike.as_array()
-        tyre = tyre_for_surface(scenario.surface, models.tyres)
-        self._tyres = tyre.as_array()[None, :]
-        self.peak_friction = abs(tyre.peak()[1])
+        self._surfaces = segment_table([(scenario.surface, scenario.mu_jumps)], models.tyres)
         self._road_spacing_m = models.road.spacing_m
         self._profiles = generate_profile(
             scenario.road_class, scenario.seed, models.road, models.road_psd_m3
@@ -257,7 +264,7 @@ class PlantEpisode:
             0,
             self.state,
             self.outputs,
-            self._tyres,
+            self._surfaces,
             self._profiles,
             self._road_spacing_m,
             self._params,
@@ -300,7 +307,7 @@ class PlantEpisode:
             self.lever_pressure_bar,
             hold_valve_open,
             release_valve_open,
-            self._tyres,
+            self._surfaces,
             self._profiles,
             self._road_spacing_m,
             self._params,
@@ -352,7 +359,7 @@ class PlantEpisode:
             pitch_rate_radps=0.0,
             rear_lift_m=0.0,
             pitched_over=False,
-            peak_friction=float(self.peak_friction),
+            peak_friction=float(outputs[bd.O_PEAK_FRICTION]),
         )
 
 
@@ -394,6 +401,7 @@ class PlantNode(Node):
                 maxima={'seed': SEED_MAX},
                 choices={'surface': SURFACES, 'road_class': (FLAT, *ROAD_CLASSES)},
             ),
+            ParameterSpec(MU_JUMPS, format_mu_jumps(default.mu_jumps), MU_JUMPS_DESCRIPTION),
             *RUN_SPECS,
         ]
         self._specs = {spec.name: spec for spec in specs}
@@ -554,7 +562,9 @@ class PlantNode(Node):
         self._phase = Phase.RUNNING
         self._started_s = self._last_progress_s = time.monotonic()
         self.get_logger().info(
-            f'episode {self._episode_count} ({settings.mode}): {scenario.surface}, road '
+            f'episode {self._episode_count} ({settings.mode}): {scenario.surface}'
+            + (f' (mu jumps {format_mu_jumps(scenario.mu_jumps)})' if scenario.mu_jumps else '')
+            + ', road '
             f'{scenario.road_class}, seed {scenario.seed}, {scenario.initial_speed_kmh} -> '
             f'{scenario.stop_speed_kmh} km/h, lever {self._lever_target_bar} bar '
             f'(rise {scenario.lever_rise_time_s} s), max {scenario.max_duration_s} s, '

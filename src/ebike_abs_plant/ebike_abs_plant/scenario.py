@@ -3,7 +3,9 @@
 A scenario fixes the surface, the road, the rider's lever input and when the episode ends. The
 lever pressure is a ramp from 0 to ``lever_pressure_bar`` over ``lever_rise_time_s`` (a step when
 0, as in the thesis) applied at t = 0. ``rear_sensor`` says whether the bike has a rear
-wheel-speed sensor (False: the controller gets no rear stream).
+wheel-speed sensor (False: the controller gets no rear stream). ``mu_jumps`` changes the surface
+along the road: ``((x_m, surface), ...)``, the surface from each x on
+(:mod:`ebike_abs_plant.road_surface`; x increasing, > 0).
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ from ebike_abs_controller.config import (
 from ebike_abs_controller.jit import njit
 from ebike_abs_controller.tyre import SURFACES
 from ebike_abs_plant.road import FLAT, ROAD_CLASSES
+from ebike_abs_plant.road_surface import MuJumps, check_mu_jumps
 
 PACKAGE = 'ebike_abs_plant'
 KMH_PER_MPS = 3.6
@@ -40,9 +43,12 @@ class Scenario:
     stop_speed_kmh: float = bounded(0.0, 120.0)
     max_duration_s: float = bounded(0.0, 600.0, strict_min=True)
     rear_sensor: bool = True
+    mu_jumps: MuJumps = ()
 
     def __post_init__(self) -> None:
         check_ranges(self)
+        # a frozen dataclass: normalise YAML lists / "x:surface" strings once, here
+        object.__setattr__(self, 'mu_jumps', check_mu_jumps(self.mu_jumps))
         if self.surface not in SURFACES:
             raise ConfigError(f'unknown surface {self.surface!r}; known: {list(SURFACES)}')
         if self.road_class not in (FLAT, *ROAD_CLASSES):
@@ -61,6 +67,11 @@ class Scenario:
         return self.initial_speed_kmh / KMH_PER_MPS
 
     @property
+    def surfaces(self) -> tuple[str, ...]:
+        """Every surface of the episode: the initial one, then those of the μ-jumps."""
+        return (self.surface, *(surface for _, surface in self.mu_jumps))
+
+    @property
     def stop_speed_mps(self) -> float:
         """Stop speed in m/s."""
         return self.stop_speed_kmh / KMH_PER_MPS
@@ -77,6 +88,10 @@ class SimulationSettings:
     control_period_s: float
     default_scenario: Scenario
     substeps_per_period: dict[str, int]
+
+    def substeps_for(self, scenario: Scenario) -> int:
+        """Integration steps per period of ``scenario``: the most any of its surfaces needs."""
+        return max(self.substeps(surface) for surface in scenario.surfaces)
 
     def substeps(self, surface: str) -> int:
         """Plant integration steps per control period on ``surface``."""

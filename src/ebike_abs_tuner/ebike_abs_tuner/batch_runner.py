@@ -36,10 +36,11 @@ from ebike_abs_controller.controller import (
     initial_controller_state,
 )
 from ebike_abs_controller.jit import njit, njit_parallel, prange
-from ebike_abs_controller.tyre import TyreCoefficients, load_tyre_table, tyre_for_surface
+from ebike_abs_controller.tyre import TyreCoefficients, load_tyre_table
 from ebike_abs_controller.wheel_sample import empty_samples
 from ebike_abs_plant import bike_dynamics as bd
 from ebike_abs_plant.road import RoadSettings, generate_profile, load_road_config
+from ebike_abs_plant.road_surface import segment_table
 from ebike_abs_plant.scenario import (
     Scenario,
     SimulationSettings,
@@ -99,6 +100,7 @@ TRACE_CHANNELS = (
     'command',
     'hold_valve_open',
     'release_valve_open',
+    'peak_friction',
 )
 TRACE_COUNT = len(TRACE_CHANNELS)
 
@@ -236,7 +238,7 @@ class BatchRunner:
         if substeps_scale < 1:
             raise ValueError(f'substeps_scale must be >= 1, got {substeps_scale!r}')
         radius = model.bike.vehicle.wheel_radius_m
-        tyres = np.stack([tyre_for_surface(s.surface, model.tyres).as_array() for s in scenarios])
+        surfaces = segment_table([(s.surface, s.mu_jumps) for s in scenarios], model.tyres)
         roads = np.stack([self._profile(s) for s in scenarios])
         speeds = np.array([s.initial_speed_mps for s in scenarios])
         state = bd.initial_state(
@@ -247,7 +249,7 @@ class BatchRunner:
         )
         outputs = np.zeros((count, bd.OUTPUT_COUNT))
         substeps = np.array(
-            [model.simulation.substeps(s.surface) * substeps_scale for s in scenarios],
+            [model.simulation.substeps_for(s) * substeps_scale for s in scenarios],
             dtype=np.int64,
         )
         sensor_params = np.stack([model.sensor.as_array(seed=s.seed) for s in scenarios])
@@ -277,7 +279,7 @@ class BatchRunner:
                 i,
                 state,
                 outputs,
-                tyres,
+                surfaces,
                 roads,
                 model.road_settings.spacing_m,
                 model.bike.as_array(),
@@ -291,7 +293,7 @@ class BatchRunner:
             empty_samples(count),
             initial_controller_state(count),
             initial_valve_state(count),
-            tyres,
+            surfaces,
             roads,
             model.road_settings.spacing_m,
             model.bike.as_array(),
@@ -338,7 +340,7 @@ def _run_batch(
     rear_samples,
     controller_state,
     valve_state,
-    tyres,
+    surfaces,
     roads,
     spacing,
     bike_params,
@@ -368,7 +370,7 @@ def _run_batch(
             rear_samples,
             controller_state,
             valve_state,
-            tyres,
+            surfaces,
             roads,
             spacing,
             bike_params,
@@ -400,7 +402,7 @@ def _run_episode(
     rear_samples,
     controller_state,
     valve_state,
-    tyres,
+    surfaces,
     roads,
     spacing,
     bike_params,
@@ -501,7 +503,7 @@ def _run_episode(
             lever,
             hold_open,
             release_open,
-            tyres,
+            surfaces,
             roads,
             spacing,
             bike_params,
@@ -577,3 +579,4 @@ def _record(
     trace[13] = command
     trace[14] = 1.0 if hold_open else 0.0
     trace[15] = 1.0 if release_open else 0.0
+    trace[16] = output_row[bd.O_PEAK_FRICTION]

@@ -59,6 +59,7 @@ from std_srvs.srv import Trigger
 from ebike_abs_controller.config import ConfigError, config_path
 from ebike_abs_controller.node_params import STREAM_DEPTH
 from ebike_abs_msgs.msg import PlantState, ValveCommand
+from ebike_abs_plant.road_surface import format_mu_jumps
 from ebike_abs_plant.scenario import Scenario
 from ebike_abs_plant.wheel_speed_sensor import MODES as SENSOR_MODES
 from ebike_abs_tuner.kpis import APPLY, DEFAULT_WINDOW_S, compute_kpis
@@ -413,6 +414,7 @@ def episode_launches(
             'lever_rise_time_s': float(scenario.lever_rise_time_s),
             'stop_speed_kmh': float(scenario.stop_speed_kmh),
             'max_duration_s': float(scenario.max_duration_s),
+            **({'mu_jumps': format_mu_jumps(scenario.mu_jumps)} if scenario.mu_jumps else {}),
             'mode': 'lockstep',
             'lockstep_timeout_s': float(request.lockstep_timeout_s),
             'autostart': False,

@@ -23,8 +23,15 @@ from std_msgs.msg import Bool, Float64, String
 
 from ebike_abs_msgs.msg import PlantState, ValveCommand
 from ebike_abs_plant.plant_node import STREAM_DEPTH, stream_qos
-from ebike_abs_tuner.bag_io import read_bag
-from ebike_abs_tuner.recorder_node import HISTORY_DEPTH, Recorder, adapted_qos, default_output_path
+from ebike_abs_tuner.bag_io import BagError, read_bag, read_custom_data
+from ebike_abs_tuner.recorder_node import (
+    HISTORY_DEPTH,
+    Recorder,
+    adapted_qos,
+    bag_topic_name,
+    default_output_path,
+    read_metadata_file,
+)
 from ros_helpers import filled_message, spin_until, wait_for_match
 
 START_TIMEOUT_S = 30.0  # a node process starts in 0.3-0.4 s; generous for VM stalls
@@ -287,12 +294,36 @@ def test_qos_adapts_to_the_publishers_inside_an_episode_namespace(
         recorder.destroy_node()
     with AnyReader([bag]) as reader:
         qos = {c.topic: c.ext.offered_qos_profiles[0] for c in reader.connections}
-    assert qos['/ep7/plant/state'].reliability == QosReliability.RELIABLE
-    assert qos['/ep7/plant/state'].depth == HISTORY_DEPTH >= STREAM_DEPTH
-    assert qos['/ep7/abs/valve_command'].reliability == QosReliability.RELIABLE
-    assert qos['/ep7/clock'].reliability == QosReliability.BEST_EFFORT
-    assert qos['/ep7/lever'].durability == QosDurability.TRANSIENT_LOCAL
-    assert qos['/ep7/lever'].depth == 1
+    # canonical names: recorded without the namespace, which the metadata keeps
+    assert set(qos) == {'/plant/state', '/abs/valve_command', '/clock', '/lever'}
+    assert read_custom_data(bag) == {'namespace': '/ep7'}
+    assert qos['/plant/state'].reliability == QosReliability.RELIABLE
+    assert qos['/plant/state'].depth == HISTORY_DEPTH >= STREAM_DEPTH
+    assert qos['/abs/valve_command'].reliability == QosReliability.RELIABLE
+    assert qos['/clock'].reliability == QosReliability.BEST_EFFORT
+    assert qos['/lever'].durability == QosDurability.TRANSIENT_LOCAL
+    assert qos['/lever'].depth == 1
+
+
+def test_bag_topic_names_drop_the_node_namespace_only():
+    assert bag_topic_name('/ep7/plant/state', '/ep7') == '/plant/state'
+    assert bag_topic_name('/ep7/plant/state', '/ep7/') == '/plant/state'
+    assert bag_topic_name('/clock', '/ep7') == '/clock'
+    assert bag_topic_name('/ep70/plant/state', '/ep7') == '/ep70/plant/state'
+    assert bag_topic_name('/plant/state', '/') == '/plant/state'
+
+
+def test_metadata_file_must_be_an_object_of_strings(tmp_path):
+    good = tmp_path / 'good.json'
+    good.write_text('{"episode": "wet-abs", "gains": "{\\"k1_mps2\\": 17.6}"}')
+    assert read_metadata_file(good) == {'episode': 'wet-abs', 'gains': '{"k1_mps2": 17.6}'}
+    for text in ('[1, 2]', '{"k": 1}', 'not json'):
+        bad = tmp_path / 'bad.json'
+        bad.write_text(text)
+        with pytest.raises(BagError, match='metadata_file'):
+            read_metadata_file(bad)
+    with pytest.raises(BagError, match='metadata_file'):
+        read_metadata_file(tmp_path / 'missing.json')
 
 
 def test_adapted_qos_matches_every_publisher():

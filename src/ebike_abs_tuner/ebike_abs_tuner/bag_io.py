@@ -23,6 +23,7 @@ from types import TracebackType
 from typing import Self
 
 import numpy as np
+import yaml
 from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
 from rosbags.highlevel import AnyReader
 from rosbags.interfaces import (
@@ -210,6 +211,19 @@ class BagWriter:
     def message_counts(self) -> dict[str, int]:
         """Messages written so far, per topic."""
         return dict(self._counts)
+
+    def set_custom_data(self, key: str, value: str) -> None:
+        """Store ``key: value`` in the bag's ``metadata.yaml`` ``custom_data`` (rosbag2 >= v6).
+
+        Raises
+        ------
+        BagError
+            If the bag is closed or ``key``/``value`` are not strings.
+        """
+        writer = self._open_writer()
+        if not isinstance(key, str) or not isinstance(value, str):
+            raise BagError(f'{self.path}: custom_data needs strings, got {key!r}: {value!r}')
+        writer.set_custom_data(key, value)
 
     def add_topic(self, topic: str, msgtype: str, *, qos: Qos | None = None) -> None:
         """Declare a topic (a rosbag2 connection) with its type definition and hash.
@@ -421,6 +435,27 @@ def read_bag(path: str | Path, topics: Collection[str] | None = None) -> dict[st
         )
         for topic in msgtypes
     }
+
+
+def read_custom_data(path: str | Path) -> dict[str, str]:
+    """The ``custom_data`` of a rosbag2's ``metadata.yaml`` ({} when it has none).
+
+    Raises
+    ------
+    BagError
+        If the path is not a readable rosbag2.
+    """
+    bag = Path(path)
+    if bag.is_file() and (bag.parent / 'metadata.yaml').is_file():
+        bag = bag.parent
+    if not (bag / 'metadata.yaml').is_file():
+        raise BagError(f'{bag}: not a rosbag2 directory (no metadata.yaml)')
+    try:
+        information = yaml.safe_load((bag / 'metadata.yaml').read_text())
+        custom = information['rosbag2_bagfile_information'].get('custom_data') or {}
+        return {str(key): str(value) for key, value in custom.items()}
+    except (OSError, yaml.YAMLError, TypeError, KeyError, AttributeError) as err:
+        raise BagError(f'{bag}: unreadable metadata.yaml: {type(err).__name__}: {err}') from None
 
 
 def _numeric_fields(message: object, prefix: str) -> Iterator[tuple[str, bool | int | float]]:

@@ -8,7 +8,11 @@
 * the controller: ``ebike_abs_controller cbm`` for ``cbm`` (gains from the surface's entry of the
   gain table unless given) and for ``none`` (ABS off, see :data:`CONTROLLER_NODES`), or
   ``reference_controller`` for ``bangbang`` and ``oracle``;
-* optionally ``ebike_abs_tuner recorder``, writing the episode's rosbag2 (:data:`RECORDED_TOPICS`).
+* optionally ``ebike_abs_tuner recorder``, writing the episode's rosbag2 (:data:`RECORDED_TOPICS`)
+  under the canonical topic names (``/plant/state``, ``/wheel/speed``, ``/abs/valve_command``, ...,
+  without the episode's namespace), with the namespace, the scenario, the controller kind and
+  the controller node's parameters in the bag's ``custom_data`` (:func:`episode_metadata`), so
+  ``replay`` can re-run the controller with the settings the episode ran with.
 
 Every process gets ``--ros-args -p use_sim_time:=true -r __ns:=/<ns> -r /clock:=/<ns>/clock
 -r /diagnostics:=/<ns>/diagnostics`` with a namespace unique to the episode, so several episodes
@@ -33,7 +37,9 @@ not connect, or the overall wall-clock timeout. Nothing here waits without a bou
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
+import json
 import math
 import os
 import secrets
@@ -57,6 +63,7 @@ from rclpy.qos import QoSProfile
 from std_srvs.srv import Trigger
 
 from ebike_abs_controller.config import ConfigError, config_path
+from ebike_abs_controller.controller import load_ros_parameters
 from ebike_abs_controller.node_params import STREAM_DEPTH
 from ebike_abs_msgs.msg import PlantState, ValveCommand
 from ebike_abs_plant.road_surface import format_mu_jumps
@@ -92,6 +99,12 @@ RECORDED_TOPICS = (
     VALVE_TOPIC,
     STATUS_TOPIC,
 )
+#: keys of the episode's bag metadata (``custom_data``; the recorder adds ``namespace``)
+METADATA_SCENARIO = 'ebike_abs.scenario'  # JSON of the Scenario fields
+METADATA_CONTROLLER = 'ebike_abs.controller'  # one of CONTROLLERS
+METADATA_CONTROLLER_NODE = 'ebike_abs.controller_node'  # executable of the controller process
+METADATA_CONTROLLER_PARAMETERS = 'ebike_abs.controller_parameters'  # JSON: params file + -p
+METADATA_FILE_NAME = 'bag_metadata.json'  # in the episode's log directory, read by the recorder
 
 TRACE_FIELDS = (
     'step',
@@ -396,9 +409,16 @@ def parameter_argument(name: str, value: ParameterValue) -> str:
 
 
 def episode_launches(
-    request: EpisodeRequest, *, expected_state_subscribers: int
+    request: EpisodeRequest,
+    *,
+    expected_state_subscribers: int,
+    metadata_file: Path | None = None,
 ) -> list[NodeLaunch]:
-    """The node processes of ``request``, plant first, recorder (if any) last."""
+    """The node processes of ``request``, plant first, recorder (if any) last.
+
+    ``metadata_file``: JSON the recorder puts into the bag's ``custom_data``
+    (:func:`write_episode_metadata`).
+    """
     scenario = request.scenario
     controller = CONTROLLER_NODES[request.controller]
     plant = NodeLaunch(
@@ -465,16 +485,55 @@ def episode_launches(
     )
     launches = [plant, sensor, actuator, control]
     if request.bag_path is not None:
+        recorder_parameters: dict[str, ParameterValue] = {
+            'output_path': str(request.bag_path),
+            'topics': recorded,
+            'canonical_names': True,
+        }
+        if metadata_file is not None:
+            recorder_parameters['metadata_file'] = str(metadata_file)
         launches.append(
             NodeLaunch(
                 TUNER_PACKAGE,
                 'recorder',
                 'recorder',
-                {'output_path': str(request.bag_path), 'topics': recorded},
+                recorder_parameters,
                 subscribes=recorded,
             )
         )
     return launches
+
+
+def episode_metadata(request: EpisodeRequest, control: NodeLaunch) -> dict[str, str]:
+    """What an episode's bag records about how it ran (string pairs for ``custom_data``).
+
+    The scenario (JSON of :class:`Scenario`), the controller kind, the controller executable and
+    its parameters as the process gets them: the ``ros__parameters`` of its ``--params-file``
+    with the ``-p`` overrides applied (without ``use_sim_time``), as JSON.
+    """
+    parameters: dict[str, object] = {}
+    if control.params_file is not None:
+        parameters.update(load_ros_parameters(control.params_file))
+    parameters.update(
+        {
+            name: list(value) if isinstance(value, tuple) else value
+            for name, value in control.parameters.items()
+        }
+    )
+    return {
+        METADATA_SCENARIO: json.dumps(dataclasses.asdict(request.scenario), sort_keys=True),
+        METADATA_CONTROLLER: request.controller,
+        METADATA_CONTROLLER_NODE: control.executable,
+        METADATA_CONTROLLER_PARAMETERS: json.dumps(parameters, sort_keys=True),
+    }
+
+
+def write_episode_metadata(request: EpisodeRequest, log_dir: Path) -> Path:
+    """Write :func:`episode_metadata` to ``<log_dir>/bag_metadata.json``; returns the path."""
+    launches = episode_launches(request, expected_state_subscribers=0)
+    path = log_dir / METADATA_FILE_NAME
+    path.write_text(json.dumps(episode_metadata(request, launches[3]), indent=2) + '\n')
+    return path
 
 
 def state_subscribers(request: EpisodeRequest) -> int:
@@ -790,7 +849,14 @@ def run_graph_episode(
     own_log_dir = request.log_dir is None
     log_dir = Path(tempfile.mkdtemp(prefix='ebike_episode_')) if own_log_dir else request.log_dir
     log_dir.mkdir(parents=True, exist_ok=True)
-    launches = episode_launches(request, expected_state_subscribers=state_subscribers(request))
+    metadata_file = None
+    if request.bag_path is not None:
+        metadata_file = write_episode_metadata(request, log_dir)
+    launches = episode_launches(
+        request,
+        expected_state_subscribers=state_subscribers(request),
+        metadata_file=metadata_file,
+    )
     for launch in launches:
         resolve_executable(launch.package, launch.executable)
     if request.bag_path is not None:

@@ -1,8 +1,12 @@
 """``recorder`` node: writes the ABS graph's topics to a rosbag2 through :mod:`bag_io`.
 
 Subscribes with ``raw=True`` (CDR bytes are written as they arrive, nothing is deserialised).
-Names count relative to the node's namespace, so an episode's ``/<ns>/plant/state`` is recorded
-like ``/plant/state``.
+Names count relative to the node's namespace, and with ``canonical_names`` (the default) they are
+written to the bag without it: an episode's ``/<ns>/plant/state`` is recorded as ``/plant/state``
+(the canonical name of DESIGN.md, so a Foxglove or PlotJuggler layout made for one run fits the
+next), and the namespace goes into the bag's ``custom_data`` (``namespace``), next to the
+string pairs of ``metadata_file`` (a JSON object, e.g. the episode's scenario and controller
+settings, written by :mod:`ebike_abs_tuner.graph_episode`).
 
 Adaptive QoS, as rosbag2 records: a topic is subscribed once the ROS graph shows a publisher of it
 (checked every ``GRAPH_POLL_PERIOD_S``), with the type and the QoS its publishers offer
@@ -32,6 +36,7 @@ to the signal.
 from __future__ import annotations
 
 import importlib
+import json
 import signal
 import sys
 from datetime import UTC, datetime
@@ -120,11 +125,39 @@ class Recorder(Node):
                 description='Subscription queue depth of volatile topics', read_only=True
             ),
         ).value
+        canonical = self.declare_parameter(
+            'canonical_names',
+            True,
+            ParameterDescriptor(
+                description='write topics of the node namespace without it (/ns/a/b as /a/b), '
+                'the namespace into the bag metadata',
+                read_only=True,
+            ),
+        ).value
+        metadata_file = self.declare_parameter(
+            'metadata_file',
+            '',
+            ParameterDescriptor(
+                description='JSON object of string pairs for the bag metadata custom_data '
+                "('' = none)",
+                read_only=True,
+            ),
+        ).value
         if self._history_depth < 1:
             raise BagError(f'history_depth={self._history_depth} must be >= 1')
+        custom_data = read_metadata_file(metadata_file) if metadata_file else {}
         path = Path(output_path or default_output_path())
         self._writer = BagWriter(path, storage=storage)
         self._wanted = [self.resolve_topic_name(t) for t in topics]
+        namespace = self.get_namespace()
+        self._bag_names = {
+            topic: bag_topic_name(topic, namespace) if canonical else topic
+            for topic in self._wanted
+        }
+        if canonical and namespace != '/':
+            custom_data['namespace'] = namespace
+        for key, value in custom_data.items():
+            self._writer.set_custom_data(key, value)
         self._recorded: dict[str, Subscription] = {}
         self._unrecordable: set[str] = set()
         self._matched: dict[str, int] = {}
@@ -164,12 +197,13 @@ class Recorder(Node):
         }
 
     def message_counts(self) -> dict[str, int]:
-        """Messages written so far per topic."""
-        return self._writer.message_counts
+        """Messages written so far per topic (as named in the graph, not in the bag)."""
+        counts = self._writer.message_counts
+        return {topic: counts.get(self._bag_names[topic], 0) for topic in self._recorded}
 
     def publish_status(self) -> None:
         """Publish the recorder's DiagnosticStatus: bag path, per topic publishers and messages."""
-        counts = self._writer.message_counts
+        counts = self.message_counts()
         values = [KeyValue(key='bag_path', value=str(self._writer.path))]
         for topic, publishers in self.matched_publisher_counts().items():
             values.append(KeyValue(key=f'{topic} publishers', value=str(publishers)))
@@ -213,7 +247,7 @@ class Recorder(Node):
         reliable = profile.reliability == ReliabilityPolicy.RELIABLE
         transient_local = profile.durability == DurabilityPolicy.TRANSIENT_LOCAL
         self._writer.add_topic(
-            topic,
+            self._bag_names[topic],
             msgtype,
             qos=offered_qos(
                 reliable=reliable, transient_local=transient_local, depth=profile.depth
@@ -235,7 +269,7 @@ class Recorder(Node):
     def _record(self, topic: str, data: bytes) -> None:
         """Write one message, stamped with the node's ROS time (simulated under use_sim_time)."""
         if self._writer.is_open:
-            self._writer.write_raw(topic, data, self.get_clock().now().nanoseconds)
+            self._writer.write_raw(self._bag_names[topic], data, self.get_clock().now().nanoseconds)
 
     def _poll_graph(self) -> None:
         """Subscribe topics that now have a publisher; report readiness and matches."""
@@ -278,6 +312,36 @@ def adapted_qos(offers: list[QoSProfile], history_depth: int) -> QoSProfile:
         reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
         durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE,
     )
+
+
+def bag_topic_name(topic: str, namespace: str) -> str:
+    """Canonical bag name of ``topic``: without ``namespace`` if inside it, else unchanged.
+
+    ``bag_topic_name('/ep7/plant/state', '/ep7')`` is ``/plant/state``; ``/clock`` stays.
+    """
+    prefix = namespace.rstrip('/') + '/'
+    if prefix != '/' and topic.startswith(prefix):
+        return '/' + topic[len(prefix) :]
+    return topic
+
+
+def read_metadata_file(path: str | Path) -> dict[str, str]:
+    """The JSON object of ``path`` as string pairs for the bag's ``custom_data``.
+
+    Raises
+    ------
+    BagError
+        The file is missing, not JSON, or not an object of strings (the message names it).
+    """
+    try:
+        data = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as err:
+        raise BagError(f'metadata_file {path}: cannot read a JSON object: {err}') from None
+    if not isinstance(data, dict) or not all(
+        isinstance(key, str) and isinstance(value, str) for key, value in data.items()
+    ):
+        raise BagError(f'metadata_file {path}: expected a JSON object of strings')
+    return data
 
 
 def default_output_path(now: datetime | None = None) -> Path:

@@ -47,6 +47,7 @@ setup(
             'braking_test = ebike_abs_tuner.braking_test:main',
             'episode_runner = ebike_abs_tuner.episode_runner_node:main',
             'recorder = ebike_abs_tuner.recorder_node:main',
+            'replay = ebike_abs_tuner.replay:main',
             'simulate = ebike_abs_tuner.simulate:main',
             'tune = ebike_abs_tuner.tune:main',
             'tuner = ebike_abs_tuner.tuner_node:main',

@@ -14,6 +14,7 @@ from matplotlib.figure import Figure
 
 from ebike_abs_tuner.bag_io import RunTrace
 from ebike_abs_tuner.kpis import APPLY, HOLD, RELEASE
+from ebike_abs_tuner.open_loop_replay import ReplayTrace
 
 DPI = 120
 
@@ -153,6 +154,74 @@ def plot_comparison(traces: Sequence[RunTrace], path: str | Path, *, wheel_radiu
         strict=True,
     ):
         axis.set_ylabel(label)
+    return _save(figure, path)
+
+
+def plot_replay(
+    traces: Sequence[ReplayTrace],
+    labels: Sequence[str],
+    path: str | Path,
+    *,
+    wheel_radius_m: float,
+    title: str = '',
+) -> Path:
+    """Write the figure of open-loop replays of one ride against its recorded commands.
+
+    Panels: measured wheel speeds omega R (front; rear when recorded); the controller's
+    estimated wheel deceleration -omega_dot R per replay; valve commands, recorded (when the bag
+    holds them) and replayed (one line per replay, slightly offset so that equal ones show).
+
+    Parameters
+    ----------
+    traces : Sequence[ReplayTrace]
+        Replays of the same ride (:func:`ebike_abs_tuner.open_loop_replay.replay_ride`).
+    labels : Sequence[str]
+        Their names.
+    path : str or Path
+        PNG file to write.
+    wheel_radius_m : float
+        R, for omega R.
+    title : str
+        Figure title (the bag).
+
+    Returns
+    -------
+    Path
+        The file written.
+    """
+    figure = Figure(figsize=(12, 8), layout='constrained')
+    speed, deceleration, command = figure.subplots(3, 1, sharex=True)
+    first = traces[0]
+    speed.plot(first.t_s, first.front_speed_radps * wheel_radius_m, label=r'front $\omega R$')
+    if np.isfinite(first.rear_speed_radps).any():
+        speed.plot(first.t_s, first.rear_speed_radps * wheel_radius_m, label=r'rear $\omega R$')
+    speed.set_ylabel('wheel speed [m/s]')
+    speed.legend()
+    if first.recorded_command is not None:
+        recorded = first.recorded_command >= 0
+        command.step(
+            first.t_s[recorded],
+            first.recorded_command[recorded],
+            where='post',
+            color='grey',
+            linewidth=3,
+            alpha=0.5,
+            label='recorded',
+        )
+    for offset, (trace, label) in enumerate(zip(traces, labels, strict=True)):
+        deceleration.plot(trace.t_s, trace.wheel_deceleration_mps2, label=label)
+        command.step(
+            trace.t_s, trace.command + 0.06 * (offset + 1), where='post', label=f'replay {label}'
+        )
+    deceleration.set_ylabel(r'estimated $-\dot\omega R$ [m/s$^2$]')
+    deceleration.legend()
+    command.set_yticks([APPLY, HOLD, RELEASE], ['APPLY', 'HOLD', 'RELEASE'])
+    command.set_ylabel('valve command')
+    command.set_xlabel('time since the first sample [s]')
+    command.legend()
+    for axis in (speed, deceleration, command):
+        axis.grid(True, alpha=0.3)
+    figure.suptitle(f'open-loop replay: {title}' if title else 'open-loop replay')
     return _save(figure, path)
 
 

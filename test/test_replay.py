@@ -1,0 +1,222 @@
+"""replay: an episode's bag through the controller core, open loop; bags of other writers.
+
+One recorded graph episode (``make demo``'s wet ABS-on run: 25 -> 8 km/h, 70 bar, road class A,
+seed 0, the surface's tuned gains) is shared by the module: its bag must carry the canonical topic
+names and the controller settings, and replaying it with those settings must give back the
+commands the ``cbm`` node sent.
+"""
+
+import json
+
+import numpy as np
+import pytest
+from rosbags.highlevel import AnyReader
+from rosbags.rosbag2 import Writer
+
+from ebike_abs_controller.commands import COMMAND_APPLY, COMMAND_RELEASE
+from ebike_abs_controller.config import config_path
+from ebike_abs_plant.scenario import load_simulation_settings
+from ebike_abs_tuner import graph_episode as ge
+from ebike_abs_tuner import replay
+from ebike_abs_tuner.bag_io import BagWriter, make_typestore, read_custom_data, read_run_trace
+from ebike_abs_tuner.wheel_streams import read_ride
+
+CANONICAL_TOPICS = {f'/{topic}' for topic in ge.RECORDED_TOPICS}
+RADIUS_M = 0.3517
+
+
+@pytest.fixture(scope='module')
+def episode(tmp_path_factory):
+    """The recorded demo-style wet episode (EpisodeResult), ABS on with the tuned gains."""
+    root = tmp_path_factory.mktemp('replay_episode')
+    scenario = load_simulation_settings().default_scenario.with_changes(surface='wet')
+    request = ge.EpisodeRequest(scenario, controller='cbm', bag_path=root / 'wet-abs' / 'bag')
+    return ge.run_graph_episode(request)
+
+
+def run_replay(capsys, *arguments):
+    """(exit code, parsed --json output or None, stderr) of ``replay ARGUMENTS --json``."""
+    code = replay.main([str(a) for a in arguments] + ['--json'])
+    captured = capsys.readouterr()
+    return code, json.loads(captured.out) if code == 0 else None, captured.err
+
+
+def test_episode_bag_has_canonical_topic_names_and_its_settings(episode):
+    with AnyReader([episode.bag_path]) as reader:
+        topics = {connection.topic for connection in reader.connections}
+    assert topics == CANONICAL_TOPICS, 'the episode namespace must not be in the topic names'
+    custom = read_custom_data(episode.bag_path)
+    assert custom['namespace'] == episode.namespace != '/'
+    assert custom[ge.METADATA_CONTROLLER] == 'cbm'
+    assert json.loads(custom[ge.METADATA_SCENARIO])['surface'] == 'wet'
+    parameters = json.loads(custom[ge.METADATA_CONTROLLER_PARAMETERS])
+    assert parameters['surface'] == 'wet' and 'k2_per_s' in parameters
+    # the project's readers take the new names as they took the namespaced ones
+    trace = read_run_trace(episode.bag_path)
+    assert trace.valve_command_source == '/abs/valve_command'
+    assert np.array_equal(trace.step, episode.trace['step'])
+
+
+def test_replay_with_the_recorded_settings_reproduces_the_commands(episode, tmp_path, capsys):
+    code, summary, _ = run_replay(capsys, episode.bag_path, '--output', tmp_path)
+    assert code == 0
+    assert summary['front_topic'] == '/wheel/speed' and summary['rear_topic'] is None
+    assert summary['command_topic'] == '/abs/valve_command'
+    assert summary['samples'] == episode.trace['step'].size
+    assert summary['commands_compared'] >= 0.99 * summary['samples']
+    assert summary['command_match_fraction'] >= 0.999
+    assert summary['releases'] == summary['recorded_releases'] == episode.kpis['release_cycles']
+    assert summary['releases'] > 0, 'the wet demo run releases: nothing compared otherwise'
+    assert 0.0 < summary['first_release_s'] < summary['duration_s']
+    assert summary['settings_sources'][1].startswith('recorded (cbm')
+    assert (tmp_path / 'replay.png').stat().st_size > 0
+    assert json.loads((tmp_path / 'replay.json').read_text())['samples'] == summary['samples']
+
+
+def test_replay_with_other_gains_commands_otherwise(episode, tmp_path, capsys):
+    code, summary, _ = run_replay(
+        capsys, episode.bag_path, '-p', 'k1_mps2:=200.0', '--output', tmp_path
+    )
+    assert code == 0
+    assert summary['releases'] == 0, 'P1 at 200 m/s^2 never fires in this ride'
+    assert summary['command_match_fraction'] < 0.99
+    thesis = config_path('ebike_abs_controller', 'cbm_gains_thesis.yaml')
+    code, summary, _ = run_replay(
+        capsys, episode.bag_path, '--compare', thesis, '--output', tmp_path
+    )
+    assert code == 0
+    assert summary['label'] == 'recorded' and summary['compare']['label'] == thesis.stem
+    assert summary['command_match_fraction'] >= 0.999
+    assert summary['compare']['command_match_fraction'] < summary['command_match_fraction']
+    assert summary['compare']['parameters']['gain_table_file'] == str(thesis)
+
+
+def test_bad_input_is_one_line_and_exit_code_2(episode, tmp_path, capsys):
+    for arguments, text in (
+        ([tmp_path / 'missing'], 'no such bag'),
+        ([episode.bag_path, '-p', 'k1_mps2:=-3.0'], 'k1_mps2'),
+        ([episode.bag_path, '-p', 'no_such:=1'], 'no_such'),
+        ([episode.bag_path, '--front-topic', '/bike/front'], '/bike/front'),
+        ([episode.bag_path, '--gains', tmp_path / 'none.yaml'], 'none.yaml'),
+    ):
+        code, _, err = run_replay(capsys, *arguments, '--output', tmp_path)
+        assert code == 2, arguments
+        assert err.startswith('replay: error:') and text in err and err.count('\n') == 1
+
+
+def write_wheel_bag(path, topics, *, speeds_radps, commands=None, namespace_free=True):
+    """A bag written by rosbags' own Writer (not this project's): WheelSpeed on ``topics``."""
+    typestore = make_typestore()
+    wheel = typestore.types['ebike_abs_msgs/msg/WheelSpeed']
+    header = typestore.types['std_msgs/msg/Header']
+    time = typestore.types['builtin_interfaces/msg/Time']
+    command_type = typestore.types['ebike_abs_msgs/msg/ValveCommand']
+    with Writer(path, version=9) as writer:
+        connections = [
+            writer.add_connection(topic, 'ebike_abs_msgs/msg/WheelSpeed', typestore=typestore)
+            for topic in topics
+        ]
+        command_connection = None
+        if commands is not None:
+            command_connection = writer.add_connection(
+                '/bike/modulator/command', 'ebike_abs_msgs/msg/ValveCommand', typestore=typestore
+            )
+        for k, speed in enumerate(speeds_radps):
+            stamp = time(sec=k // 1000, nanosec=(k % 1000) * 1_000_000)
+            for connection, omega in zip(connections, (speed, speeds_radps[0]), strict=False):
+                message = wheel(
+                    header=header(stamp=stamp, frame_id='wheel'),
+                    step=k,
+                    wheel_speed_radps=float(omega),
+                    valid=True,
+                    teeth_per_revolution=0,
+                    edge_count=0,
+                    last_tooth_period_s=0.0,
+                    time_since_last_edge_s=0.0,
+                )
+                writer.write(
+                    connection, k * 1_000_000, typestore.serialize_cdr(message, wheel.__msgtype__)
+                )
+            if command_connection is not None:
+                message = command_type(
+                    header=header(stamp=stamp, frame_id=''), step=k, command=commands[k]
+                )
+                writer.write(
+                    command_connection,
+                    k * 1_000_000,
+                    typestore.serialize_cdr(message, command_type.__msgtype__),
+                )
+
+
+def locking_wheel(samples=600):
+    """A wheel braked hard from 25 km/h: -40 m/s^2 from sample 100 on (P1 must fire)."""
+    t_s = np.arange(samples) * 0.001
+    speed_mps = 25.0 / 3.6 - 40.0 * np.clip(t_s - 0.1, 0.0, None)
+    return np.clip(speed_mps, 0.5, None) / RADIUS_M
+
+
+def test_a_bag_of_another_writer_replays_with_front_topic(tmp_path, capsys):
+    bag = tmp_path / 'other'
+    speeds = locking_wheel()
+    write_wheel_bag(bag, ['/bike/front/speed', '/bike/rear/speed'], speeds_radps=speeds)
+    code, _, err = run_replay(capsys, bag, '--output', tmp_path)
+    assert code == 2 and '--front-topic' in err, 'two unknown WheelSpeed topics: ambiguous'
+    code, summary, _ = run_replay(
+        capsys, bag, '--front-topic', '/bike/front/speed', '--rear-topic', 'bike/rear/speed',
+        '-p', 'surface:=wet', '--output', tmp_path,
+    )  # fmt: skip
+    assert code == 0
+    assert summary['front_topic'] == '/bike/front/speed'
+    assert summary['rear_topic'] == '/bike/rear/speed'
+    assert summary['samples'] == speeds.size
+    assert summary['command_match_fraction'] is None and summary['command_topic'] is None
+    assert summary['releases'] >= 1 and 0.1 < summary['first_release_s'] < 0.2
+    assert summary['settings_sources'] == ['installed cbm.params.yaml', '-p surface:=wet']
+
+
+def test_a_single_wheel_topic_of_any_name_is_the_front_wheel(tmp_path, capsys):
+    bag = tmp_path / 'single'
+    speeds = locking_wheel(300)
+    commands = [COMMAND_APPLY] * speeds.size
+    write_wheel_bag(bag, ['/logger/ws'], speeds_radps=speeds, commands=commands)
+    code, summary, _ = run_replay(capsys, bag, '-p', 'k1_mps2:=500.0', '--output', tmp_path)
+    assert code == 0 and summary['front_topic'] == '/logger/ws'
+    assert summary['command_topic'] == '/bike/modulator/command'
+    assert summary['command_match_fraction'] == 1.0, 'no release at k1 500: all APPLY'
+
+
+def test_old_namespaced_episode_bags_are_found(tmp_path):
+    bag = tmp_path / 'old'
+    typestore = make_typestore()
+    wheel = typestore.types['ebike_abs_msgs/msg/WheelSpeed']
+    header = typestore.types['std_msgs/msg/Header']
+    time = typestore.types['builtin_interfaces/msg/Time']
+    command = typestore.types['ebike_abs_msgs/msg/ValveCommand']
+    prefix = '/ebike_episode_4394_7_d723a7'
+    with BagWriter(bag, typestore=typestore) as writer:
+        writer.add_topic(f'{prefix}/wheel/speed', 'ebike_abs_msgs/msg/WheelSpeed')
+        writer.add_topic(f'{prefix}/rear_wheel/speed', 'ebike_abs_msgs/msg/WheelSpeed')
+        writer.add_topic(f'{prefix}/abs/valve_command', 'ebike_abs_msgs/msg/ValveCommand')
+        for k in range(5):
+            stamp = header(stamp=time(sec=0, nanosec=k * 1_000_000), frame_id='')
+            for topic, omega in (('rear_wheel/speed', 20.0), ('wheel/speed', 19.0 + k)):
+                writer.write(
+                    f'{prefix}/{topic}',
+                    wheel(header=stamp, step=k, wheel_speed_radps=omega, valid=True,
+                          teeth_per_revolution=48, edge_count=k, last_tooth_period_s=0.007,
+                          time_since_last_edge_s=0.0),
+                    k * 1_000_000,
+                )  # fmt: skip
+            writer.write(
+                f'{prefix}/abs/valve_command',
+                command(header=stamp, step=k, command=COMMAND_RELEASE if k == 3 else COMMAND_APPLY),
+                k * 1_000_000,
+            )
+    ride = read_ride(bag)
+    assert ride.front.topic == f'{prefix}/wheel/speed'
+    assert ride.rear.topic == f'{prefix}/rear_wheel/speed'
+    assert ride.commands.by_step()[3] == COMMAND_RELEASE
+    assert ride.front.samples['speed_radps'].tolist() == [19.0, 20.0, 21.0, 22.0, 23.0]
+    assert ride.front.samples['teeth_per_revolution'].tolist() == [48.0] * 5
+    assert ride.front.samples['present'].all() and ride.rear.samples['present'].all()
+    assert np.allclose(ride.front.stamp_s, np.arange(5) * 0.001)

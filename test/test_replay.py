@@ -60,7 +60,8 @@ def test_episode_bag_has_canonical_topic_names_and_its_settings(episode):
 def test_replay_with_the_recorded_settings_reproduces_the_commands(episode, tmp_path, capsys):
     code, summary, _ = run_replay(capsys, episode.bag_path, '--output', tmp_path)
     assert code == 0
-    assert summary['front_topic'] == '/wheel/speed' and summary['rear_topic'] is None
+    assert summary['front_topic'] == '/wheel/speed'
+    assert summary['rear_topic'] == '/rear_wheel/speed', 'the default bike has a rear sensor'
     assert summary['command_topic'] == '/abs/valve_command'
     assert summary['samples'] == episode.trace['step'].size
     assert summary['commands_compared'] >= 0.99 * summary['samples']

@@ -46,6 +46,7 @@ setup(
             'analyze = ebike_abs_tuner.analyze:main',
             'braking_test = ebike_abs_tuner.braking_test:main',
             'episode_runner = ebike_abs_tuner.episode_runner_node:main',
+            'import_csv = ebike_abs_tuner.import_csv:main',
             'recorder = ebike_abs_tuner.recorder_node:main',
             'replay = ebike_abs_tuner.replay:main',
             'simulate = ebike_abs_tuner.simulate:main',

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from ebike_abs_tuner import import_csv
 from ebike_abs_tuner.analyze import main
 from ebike_abs_tuner.bag_io import BagError, BagWriter, make_typestore, read_run_trace, run_label
 from ebike_abs_tuner.kpis import APPLY, HOLD, RELEASE
@@ -67,15 +68,16 @@ def write_episode(
     status=True,
     storage='mcap',
     release_open=None,
+    onset_s=0.0,
 ):
     """Bag of a constant-deceleration run from 25 km/h down to 8 km/h, like the recorder writes.
 
     ``commands``: {step: code} published on abs/valve_command; ``repeats``: steps whose state is
     published twice (lock-step retransmission); ``release_open``: steps with the plant's release
-    valve open (hold closed).
+    valve open (hold closed); ``onset_s``: the lever is pulled then (constant speed before).
     """
     plant_topic = f'{namespace}/plant/state'
-    duration_s = (V0_MPS - STOP_MPS) / decel_mps2 + 2 * PERIOD_S
+    duration_s = onset_s + (V0_MPS - STOP_MPS) / decel_mps2 + 2 * PERIOD_S
     steps = np.arange(int(duration_s / PERIOD_S) + 1)
     with BagWriter(path, storage=storage, typestore=typestore) as writer:
         writer.add_topic(plant_topic, 'ebike_abs_msgs/msg/PlantState')
@@ -84,17 +86,18 @@ def write_episode(
             writer.add_topic(f'{namespace}/abs/status', 'ebike_abs_msgs/msg/AbsStatus')
         for k in steps:
             t_s = k * PERIOD_S
+            braked_s = max(t_s - onset_s, 0.0)
             released = release_open is not None and k in release_open
             state = message(
                 typestore,
                 'ebike_abs_msgs/msg/PlantState',
                 header=stamp(typestore, t_s),
                 step=int(k),
-                position_m=V0_MPS * t_s - 0.5 * decel_mps2 * t_s**2,
-                speed_mps=V0_MPS - decel_mps2 * t_s,
-                wheel_speed_radps=(V0_MPS - decel_mps2 * t_s) / 0.3517,
+                position_m=V0_MPS * t_s - 0.5 * decel_mps2 * braked_s**2,
+                speed_mps=V0_MPS - decel_mps2 * braked_s,
+                wheel_speed_radps=(V0_MPS - decel_mps2 * braked_s) / 0.3517,
                 relaxed_slip=-0.95 if decel_mps2 < 5.0 else -0.05,
-                caliper_pressure_bar=min(70.0, 110.0 * t_s),
+                caliper_pressure_bar=min(70.0, 110.0 * braked_s),
                 lever_pressure_bar=70.0,
                 longitudinal_force_n=-108.8 * decel_mps2,
                 normal_force_n=FZ_N,
@@ -293,3 +296,43 @@ def test_run_labels_and_report_tables():
     assert '3.900*' in comparison and '3.94' in comparison
     assert '8 km/h' in comparison
     assert thesis_comparison_table({'unlabelled': base}, {}) is None
+
+
+def test_three_runs_in_one_table_and_overlay_aligned_at_brake_onset(tmp_path, typestore, capsys):
+    # an older episode bag (namespaced topics), a canonical one braked 0.2 s later, and a
+    # wheel-speed log without the plant (import_csv: front and rear wheel, no pressure)
+    old = write_episode(tmp_path / 'old' / 'bag', typestore, decel_mps2=6.0, namespace='/ep1')
+    late = write_episode(tmp_path / 'late' / 'bag', typestore, decel_mps2=5.0, onset_s=0.2)
+    t_s = np.arange(1200) * PERIOD_S
+    rear_mps = np.maximum(V0_MPS - 4.0 * np.maximum(t_s - 0.1, 0.0), 1.0)
+    front_mps = rear_mps * np.where(t_s > 0.1, 0.9, 1.0)  # slip -0.1 while braking
+    rows = [
+        f'{t!r},{f / 0.3517!r},{r / 0.3517!r}'
+        for t, f, r in zip(t_s.tolist(), front_mps.tolist(), rear_mps.tolist(), strict=True)
+    ]
+    log = tmp_path / 'log.csv'
+    log.write_text('time_s,front_speed_radps,rear_speed_radps\n' + '\n'.join(rows) + '\n')
+    assert import_csv.main([str(log), '--output', str(tmp_path / 'ride' / 'bag')]) == 0
+    output = tmp_path / 'three'
+    bags = [str(old), str(late), str(tmp_path / 'ride' / 'bag')]
+    assert main([*bags, '--output', str(output)]) == 0
+    out = capsys.readouterr().out
+    header = next(line for line in out.splitlines() if line.startswith('| KPI'))
+    assert [cell.strip() for cell in header.split('|')[2:5]] == ['old', 'late', 'ride']
+    assert 'aligned at brake onset' in out
+    summary = json.loads((output / 'summary.json').read_text())
+    runs = summary['runs']
+    assert runs['old']['aligned_at_s'] == pytest.approx(PERIOD_S)
+    assert runs['late']['aligned_at_s'] == pytest.approx(0.2 + PERIOD_S)
+    # the log's speed falls 1 % below v0 after 0.1 s + 0.01 v0 / 4 m/s^2
+    assert runs['ride']['aligned_at_s'] == pytest.approx(0.1 + 0.01 * V0_MPS / 4.0, abs=2e-3)
+    late_kpis, ride_kpis = runs['late']['kpis'], runs['ride']['kpis']
+    assert late_kpis['braking_distance_m'] == pytest.approx(
+        0.2 * V0_MPS + braking_distance_m(5.0), rel=1e-3
+    )
+    assert ride_kpis['min_slip'] == pytest.approx(-0.1, abs=1e-6), 'slip from the rear wheel'
+    assert ride_kpis['peak_fx_n'] is None and ride_kpis['max_caliper_pressure_bar'] is None
+    assert ride_kpis['release_cycles'] is None, 'the log holds no valve commands'
+    assert runs['ride']['valve_command_source'] == 'none recorded'
+    assert (output / 'overlay.png').stat().st_size > 10_000
+    assert '![overlay](overlay.png)' in (output / 'report.md').read_text()

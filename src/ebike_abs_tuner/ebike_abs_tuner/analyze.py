@@ -3,12 +3,21 @@
     analyze BAG [BAG ...] [--output DIR] [--stop-speed-kmh 8] [--window-s 0.85] [--oracle BAG]
             [--k1-mps2 K1] [--k3-mps2 K3] [--json]
 
-Reads each bag's PlantState, ValveCommand and AbsStatus topics (found by type, so namespaced
-episodes work), computes the KPIs of :mod:`ebike_abs_tuner.kpis`, writes ``summary.json``,
-``report.md`` and PNG plots into the output directory (default: the directory holding the first
-bag, i.e. ``runs/<name>/`` for ``runs/<name>/bag``) and prints a table of the runs side by side
-(or the summary as JSON with ``--json``). Any error (missing or corrupt bag, absent topic, bad
-data) is one line on stderr and exit code 2.
+Reads each bag's PlantState, ValveCommand and AbsStatus topics (found by type, so episode bags
+with canonical names and older namespaced ones read alike), computes the KPIs of
+:mod:`ebike_abs_tuner.kpis`, writes ``summary.json``, ``report.md`` and PNG plots into the output
+directory (default: the directory holding the first bag, i.e. ``runs/<name>/`` for
+``runs/<name>/bag``) and prints one table of the runs side by side (or the summary as JSON with
+``--json``). A bag without PlantState (a bike's log, ``import_csv``) is read from its wheel-speed
+streams (:func:`ebike_abs_tuner.wheel_streams.wheel_speed_trace`): its bike speed is the rear
+wheel's, and the KPIs that need what it does not hold (pressure, forces; slip without a rear
+wheel) are left empty.
+
+Any number of runs compare in ``overlay.png``: speed, slip and caliper pressure of every run on
+shared axes, each run's time measured from its brake onset (the first sample with caliper
+pressure, or, for wheel-speed-only runs, the first at 1 % below the initial speed), so runs that
+braked at different moments line up. Any error (missing or corrupt bag, absent topic, bad data)
+is one line on stderr and exit code 2.
 """
 
 from __future__ import annotations
@@ -20,20 +29,33 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+import numpy as np
+
 from ebike_abs_controller.bike_parameters import load_bike_params
 from ebike_abs_controller.config import ConfigError
-from ebike_abs_tuner.bag_io import BagError, RunTrace, read_run_trace
+from ebike_abs_tuner.bag_io import BagError, RunTrace, read_run_trace, run_label
 from ebike_abs_tuner.kpis import DEFAULT_WINDOW_S, KMH_PER_MPS, compute_kpis
-from ebike_abs_tuner.plots import plot_comparison, plot_run
+from ebike_abs_tuner.plots import plot_comparison, plot_overlay, plot_run
 from ebike_abs_tuner.report import (
     kpi_table,
     load_thesis_table,
     thesis_comparison_table,
     write_report,
 )
+from ebike_abs_tuner.wheel_streams import NO_COMMANDS_SOURCE, read_ride, wheel_speed_trace
 
 EXIT_ERROR = 2
 DEFAULT_STOP_SPEED_KMH = 8.0  # thesis runs end at 8 km/h
+ONSET_SPEED_FRACTION = 0.99  # wheel-speed-only runs: braking has begun 1 % below v0
+#: KPIs that need a signal a wheel-speed-only run lacks (NaN in its trace)
+KPIS_OF_SIGNAL = {
+    'relaxed_slip': ('min_slip', 'mean_slip', 'deep_slip_fraction', 'longest_lock_s', 'locked'),
+    'caliper_pressure_bar': ('brake_onset_s', 'max_caliper_pressure_bar', 'pressure_modulation_hz'),
+    'fx_n': ('peak_fx_n', 'adhesion_utilisation', 'adhesion_utilisation_ratio_to_oracle'),
+}
+COMMAND_KPIS = ('release_cycles', 'abs_active_s')  # None for a log without valve commands
+# placeholders for the missing signals: pressure from the first sample, no force, unit load
+PLACEHOLDERS = {'relaxed_slip': 0.0, 'caliper_pressure_bar': 1.0, 'fx_n': 0.0, 'fz_n': 1.0}
 
 
 def _non_negative(text: str) -> float:
@@ -97,20 +119,58 @@ def run_kpis(
     window_s: float,
     oracle_adhesion_utilisation: float | None = None,
 ) -> dict[str, object]:
-    """KPIs of one run (the relaxed slip kappa is the slip of every slip KPI)."""
-    return compute_kpis(
+    """KPIs of one run (the relaxed slip kappa is the slip of every slip KPI).
+
+    Signals the run does not hold (NaN: wheel-speed-only runs) leave their KPIs
+    (:data:`KPIS_OF_SIGNAL`) None.
+    """
+    signals = {name: getattr(trace, name) for name in PLACEHOLDERS}
+    unknown = [name for name, values in signals.items() if np.isnan(values).all()]
+    for name in unknown:
+        signals[name] = np.full(trace.t_s.size, PLACEHOLDERS[name])
+    kpis = compute_kpis(
         trace.t_s,
         trace.speed_mps,
         trace.position_m,
-        trace.relaxed_slip,
-        trace.caliper_pressure_bar,
-        trace.fx_n,
-        trace.fz_n,
+        signals['relaxed_slip'],
+        signals['caliper_pressure_bar'],
+        signals['fx_n'],
+        signals['fz_n'],
         trace.valve_command,
         stop_speed_mps=stop_speed_mps,
         window_s=window_s,
         oracle_adhesion_utilisation=oracle_adhesion_utilisation,
     )
+    for name in unknown:
+        kpis.update(dict.fromkeys(KPIS_OF_SIGNAL.get(name, ()), None))
+    if trace.valve_command_source == NO_COMMANDS_SOURCE:
+        kpis.update(dict.fromkeys(COMMAND_KPIS, None))
+    return kpis
+
+
+def read_trace(bag: Path) -> RunTrace:
+    """The run of ``bag``: from its PlantState, or else from its wheel-speed streams.
+
+    Raises the PlantState reader's BagError when the bag has neither.
+    """
+    try:
+        return read_run_trace(bag)
+    except BagError as plant_error:
+        try:
+            ride = read_ride(bag)
+        except BagError:
+            raise plant_error from None
+        radius_m = load_bike_params().vehicle.wheel_radius_m
+        return wheel_speed_trace(ride, wheel_radius_m=radius_m, label=run_label(bag))
+
+
+def brake_onset_s(trace: RunTrace, kpis: dict[str, object]) -> float:
+    """Alignment instant of a run: the KPIs' brake onset, else the speed 1 % below v0."""
+    onset = kpis.get('brake_onset_s')
+    if onset is not None:
+        return float(onset)
+    slower = np.flatnonzero(trace.speed_mps <= ONSET_SPEED_FRACTION * trace.speed_mps[0])
+    return float(trace.t_s[slower[0]]) if slower.size else 0.0
 
 
 def analyze(args: argparse.Namespace) -> dict[str, object]:
@@ -130,11 +190,11 @@ def analyze(args: argparse.Namespace) -> dict[str, object]:
     wheel_radius_m = load_bike_params().vehicle.wheel_radius_m
     thesis_m = load_thesis_table()
     output = args.output if args.output is not None else args.bags[0].resolve().parent
-    traces = _unique_labels([read_run_trace(bag) for bag in args.bags])
+    traces = _unique_labels([read_trace(bag) for bag in args.bags])
     oracle_adhesion = None
     if args.oracle is not None:
         oracle = run_kpis(
-            read_run_trace(args.oracle), stop_speed_mps=stop_speed_mps, window_s=args.window_s
+            read_trace(args.oracle), stop_speed_mps=stop_speed_mps, window_s=args.window_s
         )
         oracle_adhesion = oracle['adhesion_utilisation']
     runs = {
@@ -156,9 +216,13 @@ def analyze(args: argparse.Namespace) -> dict[str, object]:
         ).name
         for trace in traces
     }
+    onsets = {trace.label: brake_onset_s(trace, runs[trace.label]) for trace in traces}
     if len(traces) > 1:
         plots['comparison'] = plot_comparison(
             traces, output / 'comparison.png', wheel_radius_m=wheel_radius_m
+        ).name
+        plots['overlay'] = plot_overlay(
+            traces, [onsets[trace.label] for trace in traces], output / 'overlay.png'
         ).name
     notes = {
         trace.label: f'{trace.bag_path}, {trace.t_s.size} states, valve commands from '
@@ -175,6 +239,7 @@ def analyze(args: argparse.Namespace) -> dict[str, object]:
             trace.label: {
                 'bag': str(trace.bag_path),
                 'valve_command_source': trace.valve_command_source,
+                'aligned_at_s': onsets[trace.label],
                 'kpis': runs[trace.label],
             }
             for trace in traces
@@ -218,6 +283,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     if comparison is not None:
         print('\nthesis table 3.3 (distance within the window):')
         print(comparison)
+    if len(runs) > 1:
+        onsets = ', '.join(
+            f'{label} {run["aligned_at_s"]:.3f} s' for label, run in summary['runs'].items()
+        )
+        print(f'\noverlay.png aligned at brake onset: {onsets}')
     print(f'\nwrote summary.json, report.md and plots to {summary["output"]}')
     return 0
 

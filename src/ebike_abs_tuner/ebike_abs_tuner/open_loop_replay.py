@@ -42,7 +42,7 @@ from ebike_abs_controller.controller import Controller, ControllerParams
 from ebike_abs_controller.fault_monitor import FaultMonitor, FaultSettings
 from ebike_abs_controller.node_params import StepKind, classify_step
 from ebike_abs_controller.wheel_sample import WHEEL_SAMPLE_DTYPE, empty_samples
-from ebike_abs_tuner.wheel_streams import RecordedRide
+from ebike_abs_tuner.wheel_streams import RecordedRide, paired_rear_indices
 
 
 @dataclass(frozen=True)
@@ -129,13 +129,6 @@ def _release_count(commands: np.ndarray) -> int:
     known = commands[commands >= 0]
     releasing = known == COMMAND_RELEASE
     return int(np.count_nonzero(releasing & ~np.concatenate(([False], releasing[:-1]))))
-
-
-def paired_rear_indices(front_stamp_s: np.ndarray, rear_stamp_s: np.ndarray) -> np.ndarray:
-    """Index of the last rear sample stamped no later than each front sample (-1: none yet)."""
-    order = np.argsort(rear_stamp_s, kind='stable')
-    position = np.searchsorted(rear_stamp_s[order], front_stamp_s, side='right') - 1
-    return np.where(position >= 0, order[np.maximum(position, 0)], -1)
 
 
 def replay_ride(

@@ -157,6 +157,57 @@ def plot_comparison(traces: Sequence[RunTrace], path: str | Path, *, wheel_radiu
     return _save(figure, path)
 
 
+def plot_overlay(traces: Sequence[RunTrace], onsets_s: Sequence[float], path: str | Path) -> Path:
+    """Write speed, slip and caliper pressure of any number of runs on shared axes.
+
+    Each run's time is measured from its own brake onset (``onsets_s``), so runs braked at
+    different moments line up. A signal a run does not hold (NaN) is left out of its panel.
+
+    Parameters
+    ----------
+    traces : Sequence[RunTrace]
+        The runs, at least one.
+    onsets_s : Sequence[float]
+        Brake onset of each run, s since its first sample.
+    path : str or Path
+        PNG file to write.
+
+    Returns
+    -------
+    Path
+        The file written.
+
+    Raises
+    ------
+    ValueError
+        If ``traces`` is empty or ``onsets_s`` does not match it.
+    """
+    if not traces or len(onsets_s) != len(traces):
+        raise ValueError(
+            f'plot_overlay needs one onset per run, got {len(onsets_s)} for {len(traces)}'
+        )
+    figure = Figure(figsize=(11, 9), layout='constrained')
+    speed, slip, pressure = figure.subplots(3, 1, sharex=True)
+    for trace, onset_s in zip(traces, onsets_s, strict=True):
+        t = trace.t_s - onset_s
+        (line,) = speed.plot(t, trace.speed_mps, label=trace.label)
+        if np.isfinite(trace.relaxed_slip).any():
+            slip.plot(t, trace.relaxed_slip, color=line.get_color())
+        if np.isfinite(trace.caliper_pressure_bar).any():
+            pressure.plot(t, trace.caliper_pressure_bar, color=line.get_color())
+    speed.set_ylabel('bike speed [m/s]')
+    speed.legend()
+    slip.axhline(-1.0, color='grey', linestyle=':', linewidth=0.8)
+    slip.set_ylabel(r'slip $\kappa$ [-]')
+    pressure.set_ylabel('caliper pressure [bar]')
+    pressure.set_xlabel('time since brake onset [s]')
+    for axis in (speed, slip, pressure):
+        axis.grid(True, alpha=0.3)
+        axis.axvline(0.0, color='grey', linewidth=0.8)
+    figure.suptitle(f'{len(traces)} runs aligned at brake onset')
+    return _save(figure, path)
+
+
 def plot_replay(
     traces: Sequence[ReplayTrace],
     labels: Sequence[str],

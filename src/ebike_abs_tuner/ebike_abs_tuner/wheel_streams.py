@@ -24,13 +24,21 @@ from pathlib import Path
 import numpy as np
 from rosbags.highlevel import AnyReader
 
+from ebike_abs_controller.commands import COMMAND_APPLY
 from ebike_abs_controller.wheel_sample import WHEEL_SAMPLE_DTYPE, sample_from_message
-from ebike_abs_tuner.bag_io import VALVE_COMMAND_TYPE, BagError, make_typestore, read_custom_data
+from ebike_abs_tuner.bag_io import (
+    VALVE_COMMAND_TYPE,
+    BagError,
+    RunTrace,
+    make_typestore,
+    read_custom_data,
+)
 
 WHEEL_SPEED_TYPE = 'ebike_abs_msgs/msg/WheelSpeed'
 FRONT_TOPIC = '/wheel/speed'
 REAR_TOPIC = '/rear_wheel/speed'
 COMMAND_TOPIC = '/abs/valve_command'
+NO_COMMANDS_SOURCE = 'none recorded'  # RunTrace.valve_command_source of a log without them
 
 
 @dataclass(frozen=True)
@@ -248,4 +256,78 @@ def _command_stream(topic: str, messages: list[tuple[int, object]]) -> CommandSt
         topic=topic,
         step=np.array([m.step for _, m in messages], dtype=np.int64),
         command=np.array([m.command for _, m in messages], dtype=np.int64),
+    )
+
+
+def paired_rear_indices(front_stamp_s: np.ndarray, rear_stamp_s: np.ndarray) -> np.ndarray:
+    """Index of the last rear sample stamped no later than each front sample (-1: none yet)."""
+    order = np.argsort(rear_stamp_s, kind='stable')
+    position = np.searchsorted(rear_stamp_s[order], front_stamp_s, side='right') - 1
+    return np.where(position >= 0, order[np.maximum(position, 0)], -1)
+
+
+def _valid_speed(stamp_s: np.ndarray, samples: np.ndarray, what: str, bag: Path) -> np.ndarray:
+    """The measured speed with invalid samples filled in linearly from the valid ones."""
+    valid = samples['valid'] & np.isfinite(samples['speed_radps'])
+    if np.count_nonzero(valid) < 2:
+        raise BagError(f'{bag}: {what} has {np.count_nonzero(valid)} valid sample(s), need 2')
+    return np.interp(stamp_s, stamp_s[valid], samples['speed_radps'][valid])
+
+
+def wheel_speed_trace(ride: RecordedRide, *, wheel_radius_m: float, label: str) -> RunTrace:
+    """A :class:`~ebike_abs_tuner.bag_io.RunTrace` from the wheel-speed streams alone.
+
+    For rides recorded without the plant (a bike's log, ``import_csv``): the bike speed is the
+    rear wheel's circumferential speed omega_r R (the unbraked wheel), or, without a rear stream,
+    the front wheel's (then the slip is unknown); position by trapezoidal integration; slip
+    (omega_f R - v) / max(v, 0.1 m/s) (eq. 2.9) with a rear stream. Signals a wheel-speed log does
+    not hold (pressures, forces; the slip without a rear wheel) are NaN. Samples repeated or
+    stamped no later than the one before are dropped; invalid ones are filled in linearly.
+    """
+    front = ride.front
+    keep = np.concatenate(([True], np.diff(np.maximum.accumulate(front.stamp_s)) > 0.0))
+    stamp_s = front.stamp_s[keep]
+    if stamp_s.size < 2:
+        raise BagError(f'{ride.bag_path}: {front.topic} holds {stamp_s.size} sample(s), need 2')
+    front_radps = _valid_speed(stamp_s, front.samples[keep], front.topic, ride.bag_path)
+    nan = np.full(stamp_s.size, np.nan)
+    slip = nan
+    if ride.rear is not None:
+        rear_radps = _valid_speed(
+            ride.rear.stamp_s, ride.rear.samples, ride.rear.topic, ride.bag_path
+        )
+        speed_mps = np.interp(stamp_s, ride.rear.stamp_s, rear_radps) * wheel_radius_m
+        slip = (front_radps * wheel_radius_m - speed_mps) / np.maximum(speed_mps, 0.1)
+    else:
+        speed_mps = front_radps * wheel_radius_m
+    t_s = stamp_s - stamp_s[0]
+    position_m = np.concatenate(
+        ([0.0], np.cumsum(0.5 * (speed_mps[1:] + speed_mps[:-1]) * np.diff(t_s)))
+    )
+    steps = front.step[keep]
+    if ride.commands is not None:
+        order = np.argsort(ride.commands.step, kind='stable')
+        command_steps, codes = ride.commands.step[order], ride.commands.command[order]
+        index = np.searchsorted(command_steps, steps, side='right') - 1
+        valve_command = np.where(index >= 0, codes[np.maximum(index, 0)], COMMAND_APPLY)
+        source = ride.commands.topic
+    else:
+        valve_command = np.full(stamp_s.size, COMMAND_APPLY)
+        source = NO_COMMANDS_SOURCE
+    return RunTrace(
+        label=label,
+        bag_path=ride.bag_path,
+        t_s=t_s,
+        step=steps,
+        position_m=position_m,
+        speed_mps=speed_mps,
+        wheel_speed_radps=front_radps,
+        relaxed_slip=slip,
+        kinematic_slip=slip,
+        caliper_pressure_bar=nan,
+        lever_pressure_bar=nan,
+        fx_n=nan,
+        fz_n=nan,
+        valve_command=valve_command.astype(np.int64),
+        valve_command_source=source,
     )

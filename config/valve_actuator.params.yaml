@@ -5,4 +5,7 @@
 # override that.
 /**:
   ros__parameters:
-    use_sim_time: true              # the plant's /clock (lock-step simulation)
+    use_sim_time: true              # the plant's /clock (lock-step simulation); false on a bike
+    # modulator fail-safe, wall-clock mode (use_sim_time false) only: no valid command for this
+    # long de-energises both valves (hold open, release closed: plain rider braking)
+    command_timeout_s: 0.010

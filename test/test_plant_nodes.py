@@ -615,7 +615,10 @@ class ActuatorPeer:
 
 def test_actuator_is_idempotent_and_resets(ros_context, ros_executor, make_node, add_node):
     peer = ActuatorPeer(make_node, ros_executor)
-    actuator = add_node(ValveActuatorNode(context=ros_context))
+    # lock-step (sim time): no wall-clock command timeout between the test's slow round trips
+    actuator = add_node(
+        ValveActuatorNode(context=ros_context, parameter_overrides=overrides(use_sim_time=True))
+    )
     assert wait_for_match(ros_executor, peer.commands)
     replies = [peer.send(k, COMMAND_RELEASE) for k in range(10)]
     assert replies[0].hold_valve_open and not replies[0].release_valve_open  # delays

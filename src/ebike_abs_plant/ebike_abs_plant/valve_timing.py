@@ -167,3 +167,28 @@ def update_valves(i, state, command, time_s, params):
         params[VP_RELEASE_CLOSE_DELAY_S],
     )
     return row[V_HOLD_OPEN] > 0.5, row[V_RELEASE_OPEN] > 0.5
+
+
+def de_energise_valves(i: int, state: np.ndarray, time_s: float) -> tuple[bool, bool]:
+    """Put the valves of episode ``i`` in their de-energised state at once, at ``time_s``.
+
+    A solenoid without current returns to its rest position: the normally open hold valve opens
+    and the normally closed release valve closes (plain rider braking, the APPLY pair). It is the
+    modulator driver's fail-safe, so neither the switching-rate limit nor a pending change holds
+    it back; a valve that moves counts as a switch started and finished at ``time_s``. Not
+    compiled: it runs once per fault, not per period.
+
+    Returns the (hold_open, release_open) pair, i.e. (True, False).
+    """
+    row = state[i]
+    for open_col, pending_col, start_col, switched_col, rest in (
+        (V_HOLD_OPEN, V_HOLD_PENDING, V_HOLD_SWITCH_START_S, V_HOLD_SWITCHED_S, 1.0),
+        (V_RELEASE_OPEN, V_RELEASE_PENDING, V_RELEASE_SWITCH_START_S, V_RELEASE_SWITCHED_S, 0.0),
+    ):
+        row[pending_col] = -1.0
+        if row[open_col] != rest:
+            row[open_col] = rest
+            row[start_col] = time_s
+            row[switched_col] = time_s
+            row[V_SWITCH_COUNT] += 1.0
+    return True, False

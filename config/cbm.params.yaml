@@ -33,3 +33,12 @@
     sensor_timeout_s: 0.05            # no valid sample for longer than this: fault
     fault_recovery_samples: 5         # consecutive valid samples that clear a fault
     status_rate_hz: 50.0              # /abs/status and /diagnostics (read-only)
+    # deadline watch (node only, read-only): latency from a sample's stamp to its command
+    deadline_s: 0.001                 # later than this is a miss (one sample period at 1 kHz)
+    deadline_window_samples: 1000     # percentiles and windowed misses over the last second
+    deadline_warn_misses: 10          # misses within the window: /diagnostics WARN
+    deadline_fault_misses: 100        # misses within the window: fault, fail-safe APPLY, ERROR
+    # hot path (node only, read-only): start-up measures of the process
+    gc_collect_period_s: 1.0          # gc frozen after start-up, own collections this often (0: automatic gc)
+    cpu_affinity: ''                  # CPUs of all its threads, e.g. '1' ('' = any)
+    realtime_priority: 0              # SCHED_FIFO priority 1-99 of its threads (0: normal scheduling)

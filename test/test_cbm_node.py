@@ -130,6 +130,10 @@ def cbm_peer(ros_context, ros_executor, make_node):
     def factory(node_class=CbmNode, sample_type=WheelSpeed, topic='wheel/speed', **parameters):
         # wall-clock stalls of these VMs must not time the sensor out, except where tested
         parameters.setdefault('sensor_timeout_s', 30.0)
+        # the samples here are stamped in simulated seconds on a wall-clock node, so each command
+        # is decades "late": no deadline WARN or fault here (test_cbm_deadline.py tests them)
+        parameters.setdefault('deadline_warn_misses', 1000)
+        parameters.setdefault('deadline_fault_misses', 1000)
         node = node_class(
             context=ros_context,
             parameter_overrides=[
@@ -262,7 +266,11 @@ def test_sensor_dropout_gives_apply_and_a_timeout_fault(cbm_peer):
 
 def test_the_valve_actuator_applies_the_timeout_command(cbm_peer, ros_context, ros_executor):
     peer = cbm_peer(surface='wet', r_boundaries=['R2'], release_delay_s=0.5, sensor_timeout_s=0.2)
-    actuator = ValveActuatorNode(context=ros_context)
+    # the actuator as in the lock-step graph (sim time): the samples here are stamped in
+    # simulated seconds and come slower than its wall-clock command timeout would allow
+    actuator = ValveActuatorNode(
+        context=ros_context, parameter_overrides=[Parameter('use_sim_time', value=True)]
+    )
     ros_executor.add_node(actuator)
     try:
         states: list[ValveState] = []

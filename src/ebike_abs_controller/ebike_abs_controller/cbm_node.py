@@ -30,6 +30,18 @@ Lock-step stream (as the plant nodes): a sample with the step just answered is a
 with the same command, touching nothing; a step going back to 0 (a new episode) resets the
 controller and the fault monitor (the rejected-sample count is kept).
 
+Deadline (:mod:`~ebike_abs_controller.deadline_monitor`): every answered sample's latency and
+inter-arrival time go into preallocated ring buffers; commands later than ``deadline_s`` are
+counted (wall-clock mode only), published on ``/diagnostics`` (``latency_p50_us``,
+``latency_p99_us``, ``latency_max_us``, ``interarrival_p99_us``, ``deadline_misses``,
+``deadline_s``; WARN from ``deadline_warn_misses`` within the window) and in
+``AbsStatus.deadline_miss_count``; ``deadline_fault_misses`` within the window raise
+FAULT_DEADLINE_MISSED (fail-safe APPLY, ERROR). Hot path (:mod:`~ebike_abs_controller.hot_path`):
+the controller kernel is compiled and run through a braking trace at construction, and
+:meth:`AbsControllerNode.enter_hot_path` (called by ``main()`` once the node is built) freezes the
+start-up objects and takes over garbage collection (``gc_collect_period_s``), and applies
+``cpu_affinity`` and ``realtime_priority``, before the node logs that it is ready.
+
 Parameters: the fields of :class:`~ebike_abs_controller.controller.ControllerSettings` (ranges
 from there, the gains from the ``surface`` entry of the gain table unless ``k1_mps2``,
 ``k3_mps2`` or ``release_delay_s`` are set), ``sensor_timeout_s``, ``fault_recovery_samples`` and
@@ -48,6 +60,7 @@ import dataclasses
 import math
 import re
 import sys
+import time
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -79,7 +92,14 @@ from ebike_abs_controller.controller import (
     load_ros_parameters,
     settings_from_parameters,
 )
-from ebike_abs_controller.fault_monitor import FAULT_NAMES, FaultMonitor, FaultSettings
+from ebike_abs_controller.deadline_monitor import DeadlineMonitor, DeadlineSettings
+from ebike_abs_controller.fault_monitor import FAULT_NAMES, FAULT_NONE, FaultMonitor, FaultSettings
+from ebike_abs_controller.hot_path import (
+    GcSchedule,
+    HotPathSettings,
+    pin_to_cpus,
+    use_realtime_priority,
+)
 from ebike_abs_controller.node_params import (
     ParameterError,
     ParameterSpec,
@@ -124,7 +144,21 @@ DESCRIPTIONS = {
     'sensor_timeout_s': 'fault when no valid wheel-speed sample came for this long, s',
     'fault_recovery_samples': 'consecutive valid samples that clear a fault',
     'status_rate_hz': 'rate of abs/status and /diagnostics, Hz (read-only)',
+    'deadline_s': 'a command later than this after its sample is a deadline miss, s (read-only)',
+    'deadline_window_samples': 'samples of the latency percentiles and miss window (read-only)',
+    'deadline_warn_misses': 'misses within the window that make /diagnostics WARN (read-only)',
+    'deadline_fault_misses': 'misses within the window that raise fail-safe APPLY (read-only)',
+    'gc_collect_period_s': (
+        'own garbage collections this often, gc frozen and disabled in between, s '
+        '(0: automatic gc; read-only)'
+    ),
+    'cpu_affinity': "CPUs of the node's threads, e.g. '1' or '2,3' ('' = any; read-only)",
+    'realtime_priority': 'SCHED_FIFO priority 1-99 of its threads (0: normal; read-only)',
 }
+FAULT_DEADLINE_MISSED = int(AbsStatus.FAULT_DEADLINE_MISSED)
+START_UP_SETTINGS = (DeadlineSettings, HotPathSettings)  # read-only parameters
+WARM_UP_SAMPLES = 200
+WARM_UP_DECELERATION_MPS2 = 150.0  # beyond every k1 of the gain table: releases in the warm-up
 CBM_SETTINGS = (
     'surface',
     'gain_table_file',
@@ -264,8 +298,13 @@ class AbsControllerNode(Node):
         self._last_speed_radps = math.nan
         self._last_fault_code = self._monitor.fault_code
         self._front_sample = wheel_sample(0.0, valid=False)
-        self._controller.step(0.0, self._front_sample)  # compile the kernel before the first sample
-        self._controller.reset()
+        deadline_settings, self._hot_path = self._declare_start_up_settings()
+        self._deadline = DeadlineMonitor(
+            deadline_settings, check_deadline=not self.get_parameter('use_sim_time').value
+        )
+        self._gc = GcSchedule(self._hot_path.gc_collect_period_s)
+        self._gc_idle = True  # no sample answered since the last gc tick
+        self._warm_up()
 
         # reliable and deep: a command per sample, none lost to a recorder that falls behind
         self._command_publisher = self.create_publisher(
@@ -424,6 +463,80 @@ class AbsControllerNode(Node):
     def _watchdog_period_s(self) -> float:
         return self._monitor.settings.sensor_timeout_s / WATCHDOG_CHECKS_PER_TIMEOUT
 
+    def _declare_start_up_settings(self) -> tuple[DeadlineSettings, HotPathSettings]:
+        """Declare the read-only deadline and hot-path parameters (defaults: params file)."""
+        file_values = load_ros_parameters(self._defaults.path)
+        where = f'{self._defaults.path}:ros__parameters'
+        built = []
+        for cls in START_UP_SETTINGS:
+            names = [field.name for field in dataclasses.fields(cls)]
+            defaults = from_mapping(cls, {name: file_values.get(name) for name in names}, where)
+            values = {}
+            for name in names:
+                default = getattr(defaults, name)
+                bounds = _bounds(cls, name) if not isinstance(default, str) else (None, None)
+                descriptor = ParameterSpec(name, default, DESCRIPTIONS[name], *bounds).descriptor()
+                descriptor.read_only = True
+                values[name] = self._declare_checked(name, default, descriptor).value
+            built.append(from_mapping(cls, values, f'{self.get_name()} parameters'))
+        return built[0], built[1]
+
+    def _warm_up(self) -> None:
+        """Compile the kernel and run it through a braking trace: sample 1 as fast as sample 1000.
+
+        Every per-sample path of the node (fault monitor, deadline monitor, messages, status)
+        runs once too; all of them start afresh afterwards.
+        """
+        sample = self._front_sample
+        deceleration_radps2 = WARM_UP_DECELERATION_MPS2 / self._controller.params.cbm.wheel_radius_m
+        for k in range(WARM_UP_SAMPLES):
+            sample[0]['valid'] = True
+            sample[0]['present'] = True
+            sample[0]['speed_radps'] = max(20.0 - deceleration_radps2 * k * 1e-3, 1.0)
+            self._controller.step(k * 1e-3, sample)
+            self._monitor.check_sample(k * 1e-3, float(sample[0]['speed_radps']), True, k * 1e-3)
+            self._deadline.record(1e-4, k * 1e-3)
+        sample_from_message(WheelSpeed(), sample)
+        ValveCommand(header=Header(), step=0, command=self._controller.command)
+        self._diagnostics(self._status())
+        self._controller.reset()
+        self._monitor = FaultMonitor(self._monitor.settings)
+        self._deadline = DeadlineMonitor(self._deadline.settings, self._deadline.check_deadline)
+
+    def enter_hot_path(self) -> None:
+        """Once the node is built: CPU affinity, SCHED_FIFO and the gc schedule; log ready."""
+        for warning in (
+            pin_to_cpus(self._hot_path.cpus),
+            use_realtime_priority(self._hot_path.realtime_priority),
+        ):
+            if warning is not None:
+                self.get_logger().warning(warning)
+        if self._gc.active:
+            self.create_timer(self._gc.period_s, self._gc_tick)
+        self._gc.start()
+        gc_text = (
+            f'frozen, collected every {self._gc.period_s} s' if self._gc.active else 'automatic'
+        )
+        self.get_logger().info(
+            f'ready: kernels compiled and warmed; gc {gc_text}; '
+            f'cpu_affinity {self._hot_path.cpu_affinity or "any"}; realtime_priority '
+            f'{self._hot_path.realtime_priority}; deadline {self._deadline.settings.deadline_s} s'
+            f'{"" if self._deadline.check_deadline else " (sim time: not checked)"}'
+        )
+
+    def _gc_tick(self) -> None:
+        """Collections are due; collect here only when no sample came since the last tick."""
+        if self._gc_idle:
+            self._gc.collect()
+        else:
+            self._gc.due = True
+        self._gc_idle = True
+
+    def destroy_node(self) -> None:
+        """Destroy the node; the process gets its automatic garbage collector back."""
+        self._gc.stop()
+        super().destroy_node()
+
     # --- samples ----------------------------------------------------------------------------
 
     def _now_s(self) -> float:
@@ -434,6 +547,7 @@ class AbsControllerNode(Node):
 
         ``front``: the (1,) WHEEL_SAMPLE_DTYPE array of the sample.
         """
+        receipt_s = time.time()
         omega_radps = float(front[0]['speed_radps'])
         valid = bool(front[0]['valid'])
         kind = classify_step(step, self._last_step)
@@ -443,6 +557,7 @@ class AbsControllerNode(Node):
         if kind == StepKind.RESET:
             self._controller.reset()
             self._monitor.reset()
+            self._deadline.restart_intervals()
             self._failsafe_step = None
         stamp_s = stamp_seconds(header.stamp)
         if self._monitor.check_sample(stamp_s, omega_radps, valid, self._now_s()):
@@ -451,7 +566,7 @@ class AbsControllerNode(Node):
                 self._last_speed_radps = omega_radps
         else:
             self._controller.reset()
-        if self._monitor.faulted or step == self._failsafe_step:
+        if self._monitor.faulted or self._deadline.faulted or step == self._failsafe_step:
             command = COMMAND_APPLY
         else:
             command = self._controller.command
@@ -460,7 +575,13 @@ class AbsControllerNode(Node):
             self._last_step = step
             self._last_answer = self._last_command
         self._command_publisher.publish(self._last_command)
+        # wall clock: from the sensor's stamp; sim time: the node's own part (deadline_monitor)
+        start_s = stamp_s if self._deadline.check_deadline else receipt_s
+        self._deadline.record(time.time() - start_s, receipt_s)
         self._report_fault_change()
+        self._gc_idle = False
+        if self._gc.due:
+            self._gc.collect()  # right after a command: the next sample is a period away
 
     def _check_timeout(self) -> None:
         """Raise the sensor timeout; publish the timeout command (module docstring)."""
@@ -481,17 +602,25 @@ class AbsControllerNode(Node):
         self._command_publisher.publish(self._last_command)
         self._report_fault_change()
 
+    def _fault(self) -> tuple[int, str]:
+        """The active fault (code, text): the stream's first, else the deadline's."""
+        if self._monitor.faulted or not self._deadline.faulted:
+            return self._monitor.fault_code, self._monitor.fault_text
+        settings = self._deadline.settings
+        return FAULT_DEADLINE_MISSED, (
+            f'{self._deadline.window_misses} of the last {settings.deadline_window_samples} '
+            f'commands later than deadline_s {settings.deadline_s}'
+        )
+
     def _report_fault_change(self) -> None:
-        code = self._monitor.fault_code
+        code, text = self._fault()
         if code == self._last_fault_code:
             return
         self._last_fault_code = code
-        if self._monitor.faulted:
-            self.get_logger().error(
-                f'fault {FAULT_NAMES[code]}: {self._monitor.fault_text}; commanding APPLY'
-            )
+        if code != FAULT_NONE:
+            self.get_logger().error(f'fault {fault_name(code)}: {text}; commanding APPLY')
         else:
-            self.get_logger().info('wheel-speed stream valid again: control resumed')
+            self.get_logger().info('fault cleared: control resumed')
         self._publish_status()
 
     # --- status -----------------------------------------------------------------------------
@@ -507,17 +636,30 @@ class AbsControllerNode(Node):
         return self._monitor
 
     @property
+    def deadline_monitor(self) -> DeadlineMonitor:
+        """The deadline watch in use (read-only use: misses, fault, statistics)."""
+        return self._deadline
+
+    @property
+    def gc_schedule(self) -> GcSchedule:
+        """The garbage-collection schedule of :meth:`enter_hot_path`."""
+        return self._gc
+
+    @property
     def phase(self) -> int:
         """AbsStatus phase: FAULT while a fault is active, else the controller's."""
-        return PHASE_FAULT if self._monitor.faulted else self._controller.phase
+        faulted = self._monitor.faulted or self._deadline.faulted
+        return PHASE_FAULT if faulted else self._controller.phase
 
     def _status(self) -> AbsStatus:
         controller, monitor = self._controller, self._monitor
+        fault_code, fault_text = self._fault()
         return AbsStatus(
             header=Header(stamp=self.get_clock().now().to_msg()),
             phase=self.phase,
-            fault_code=monitor.fault_code,
-            fault_text=monitor.fault_text,
+            fault_code=fault_code,
+            fault_text=fault_text,
+            deadline_miss_count=self._deadline.miss_count,
             surface=str(self.get_parameter('surface').value),
             wheel_speed_radps=self._last_speed_radps,
             wheel_deceleration_mps2=controller.wheel_deceleration_mps2,
@@ -530,16 +672,23 @@ class AbsControllerNode(Node):
         )
 
     def _diagnostics(self, status: AbsStatus) -> DiagnosticArray:
-        if self._monitor.faulted:
+        deadline = self._deadline.statistics()
+        if self._monitor.faulted or self._deadline.faulted:
             level, message = DiagnosticStatus.ERROR, f'fail-safe APPLY: {status.fault_text}'
         elif self._last_step is None:
             level, message = DiagnosticStatus.WARN, 'no wheel-speed sample received yet'
+        elif self._deadline.warning:
+            level = DiagnosticStatus.WARN
+            message = (
+                f'{deadline.window_misses} of the last {deadline.samples} commands later than '
+                f'deadline_s {self._deadline.settings.deadline_s}'
+            )
         else:
             level, message = DiagnosticStatus.OK, f'phase {PHASE_NAMES[status.phase]}'
         values = {
             'controller': self._controller.params.kind,
             'phase': PHASE_NAMES[status.phase],
-            'fault': FAULT_NAMES[status.fault_code],
+            'fault': fault_name(status.fault_code),
             'surface': status.surface,
             'wheel_speed_radps': f'{status.wheel_speed_radps:.4f}',
             'wheel_deceleration_mps2': f'{status.wheel_deceleration_mps2:.3f}',
@@ -548,6 +697,15 @@ class AbsControllerNode(Node):
             'rejected_sample_count': str(status.rejected_sample_count),
             'last_command': COMMAND_NAMES[status.last_command],
             'last_step': str(self._last_step),
+            'latency_p50_us': f'{deadline.latency_p50_us:.1f}',
+            'latency_p99_us': f'{deadline.latency_p99_us:.1f}',
+            'latency_max_us': f'{deadline.latency_max_us:.1f}',
+            'interarrival_p99_us': f'{deadline.interarrival_p99_us:.1f}',
+            'deadline_misses': str(deadline.deadline_misses),
+            'deadline_window_misses': str(deadline.window_misses),
+            'deadline_s': str(self._deadline.settings.deadline_s),
+            'deadline_checked': str(self._deadline.check_deadline).lower(),
+            'gc_collections': str(self._gc.collections),
         }
         return DiagnosticArray(
             header=status.header,
@@ -593,9 +751,21 @@ class CbmNode(AbsControllerNode):
         self._answer(sample.header, sample.step, self._front_sample, math.nan)
 
 
+def fault_name(code: int) -> str:
+    """Name of an AbsStatus fault code (the stream's of fault_monitor, or the deadline's)."""
+    return 'DEADLINE_MISSED' if code == FAULT_DEADLINE_MISSED else FAULT_NAMES[code]
+
+
+def start_cbm_node() -> CbmNode:
+    """A :class:`CbmNode` in its hot-path set-up (what ``main()`` runs)."""
+    node = CbmNode()
+    node.enter_hot_path()
+    return node
+
+
 def main(args: list[str] | None = None) -> int:
     """Run the ``cbm`` node; returns its exit code (2 on bad parameters)."""
-    return run_node(CbmNode, NODE_NAME, args)
+    return run_node(start_cbm_node, NODE_NAME, args)
 
 
 if __name__ == '__main__':

@@ -33,6 +33,7 @@ types only (no default values besides "unset").
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -80,12 +81,14 @@ from ebike_abs_controller.commands import (
     PHASE_RELEASE,
 )
 from ebike_abs_controller.config import ConfigError, bounded, config_path, from_mapping, load_yaml
+from ebike_abs_controller.deadline_monitor import DeadlineSettings
 from ebike_abs_controller.gain_table import (
     PACKAGE,
     check_fields,
     gains_for_surface,
     load_gain_table,
 )
+from ebike_abs_controller.hot_path import HotPathSettings
 from ebike_abs_controller.jit import njit
 from ebike_abs_controller.tyre import load_tyre_table, tyre_for_surface
 from ebike_abs_controller.wheel_sample import empty_samples
@@ -116,7 +119,14 @@ GAIN_NAMES = ('k1_mps2', 'k3_mps2', 'release_delay_s')
 # the controller nodes' ROS parameters file: every default of ControllerSettings and the nodes
 CONTROLLER_PARAMS_FILE = 'cbm.params.yaml'
 # keys of config/cbm.params.yaml that configure the node around the controller, not the controller
-NODE_SETTINGS = ('sensor_timeout_s', 'fault_recovery_samples', 'status_rate_hz', 'use_sim_time')
+NODE_SETTINGS = (
+    'sensor_timeout_s',
+    'fault_recovery_samples',
+    'status_rate_hz',
+    'use_sim_time',
+    *(field.name for field in dataclasses.fields(DeadlineSettings)),
+    *(field.name for field in dataclasses.fields(HotPathSettings)),
+)
 
 
 @dataclass(frozen=True)

@@ -36,7 +36,11 @@ def test_runs_succeed_with_one_progress_line_each(wet_run):
     assert len(progress) == 3, done.stdout
     for name in ('wet-abs', 'wet-off', 'wet-oracle'):
         line = next(line for line in progress if name in line)
-        assert ' m to 8 km/h' in line and 's wall' in line
+        assert ' m to 8 km/h' in line and 's wall' in line and ' elapsed' in line
+    # each run says when it starts, before any result (a line at once, not after a minute)
+    lines = done.stdout.splitlines()
+    starts = [k for k, line in enumerate(lines) if line.startswith('  start ')]
+    assert len(starts) == 3 and starts[0] == 1 and starts[1] < lines.index(progress[0])
 
 
 def test_every_run_is_a_readable_bag(wet_run):

@@ -8,7 +8,10 @@ and off, plus the reference controller, the peak-slip oracle, per surface), each
 :func:`ebike_abs_tuner.graph_episode.run_graph_episode`: plant, wheel-speed sensor, valve actuator
 and controller as separate processes over DDS, recorded by the ``recorder`` node. Every run uses
 the scenario defaults of ``config/simulation.yaml`` with its surface; ABS-on runs use the
-surface's entry of the gain table (``config/cbm_gains.yaml``). One progress line per run.
+surface's entry of the gain table (``config/cbm_gains.yaml``). Progress as it goes
+(:mod:`ebike_abs_tuner.progress`): a line when a run starts, one ``[done/total]`` line when it
+ends, and every 15 s a line with the running runs' simulated time and speed; each with the time
+elapsed and the expected time left.
 
 Outputs under ``<runs-dir>/<name>/`` (``<name>`` defaults to the UTC time):
 
@@ -61,6 +64,7 @@ from ebike_abs_tuner.graph_episode import (
     run_graph_episode,
 )
 from ebike_abs_tuner.plots import plot_comparison, plot_run
+from ebike_abs_tuner.progress import RunProgress
 from ebike_abs_tuner.report import kpi_table, markdown_table, thesis_comparison_table
 
 PROG = 'braking_test'
@@ -258,8 +262,8 @@ def load_matrix(args: argparse.Namespace, output: Path) -> Matrix:
     return Matrix(runs=runs, window_s=float(window_s), thesis_m=thesis_m, gains=gains)
 
 
-def _progress(index: int, total: int, run: MatrixRun, line: str) -> None:
-    print(f'[{index:>2}/{total}] {run.name:<12} {MODE_TITLES[run.mode]:<17} {line}', flush=True)
+def _print_line(line: str) -> None:
+    print(line, flush=True)
 
 
 def run_matrix(matrix: Matrix, jobs: int, stop: threading.Event) -> dict[str, EpisodeResult | str]:
@@ -267,17 +271,27 @@ def run_matrix(matrix: Matrix, jobs: int, stop: threading.Event) -> dict[str, Ep
     ordered = sorted(matrix.runs, key=lambda run: SURFACE_ORDER.index(run.surface))
     outcomes: dict[str, EpisodeResult | str] = {}
     total = len(ordered)
+    progress = RunProgress(total, jobs, _print_line)
+
+    def run_one(run: MatrixRun) -> EpisodeResult:
+        if stop.is_set():
+            raise EpisodeCancelledError(f'{run.name} cancelled before it started')
+        progress.started(run.name, MODE_TITLES[run.mode])
+        return run_graph_episode(
+            run.request(matrix.window_s),
+            should_stop=stop.is_set,
+            on_feedback=lambda sim_time_s, speed_mps: progress.feedback(
+                run.name, sim_time_s, speed_mps
+            ),
+        )
+
     with ThreadPoolExecutor(max_workers=jobs, thread_name_prefix='episode') as pool:
-        futures: dict[Future, MatrixRun] = {
-            pool.submit(
-                run_graph_episode, run.request(matrix.window_s), should_stop=stop.is_set
-            ): run
-            for run in ordered
-        }
+        futures: dict[Future, MatrixRun] = {pool.submit(run_one, run): run for run in ordered}
         pending = set(futures)
         try:
             while pending:
                 done, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
+                progress.tick()
                 for future in done:
                     run = futures[future]
                     try:
@@ -286,7 +300,7 @@ def run_matrix(matrix: Matrix, jobs: int, stop: threading.Event) -> dict[str, Ep
                         continue
                     except (GraphEpisodeError, ConfigError, OSError, ValueError) as error:
                         outcomes[run.name] = str(error)
-                        _progress(len(outcomes), total, run, f'FAILED: {error}')
+                        progress.finished(run.name, MODE_TITLES[run.mode], f'FAILED: {error}')
                         continue
                     outcomes[run.name] = result
                     distance = (
@@ -295,10 +309,9 @@ def run_matrix(matrix: Matrix, jobs: int, stop: threading.Event) -> dict[str, Ep
                         if result.kpis['stopped']
                         else f'{result.braking_distance_m:7.3f} m, stop speed not reached'
                     )
-                    _progress(
-                        len(outcomes),
-                        total,
-                        run,
+                    progress.finished(
+                        run.name,
+                        MODE_TITLES[run.mode],
                         f'{distance}, {result.sim_time_s:6.3f} s simulated in '
                         f'{result.total_wall_time_s:5.1f} s wall '
                         f'(real-time factor {result.real_time_factor:.2f})',

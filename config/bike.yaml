@@ -13,6 +13,20 @@ vehicle:
   rolling_torque_nm: 0.0            # M_r (neglected in the thesis)
   axle_damping_nms: 0.001           # b_r, N m s/rad
   torque_smoothing_radps: 1.0       # omega scale of the tanh(-omega) brake-torque smoothing (eq. 2.4)
+  # Two-wheel pitch model (issue 11; not in the thesis). The centre of mass lies
+  # (1 - lambda) L = 0.75 m behind the front contact and h_G = 1.0 m up (table 2.3), so the rear
+  # unloads at g (1 - lambda) L / h_G = 7.35 m/s^2 and the point of no return is
+  # atan(0.75 / 1.0) = 36.9 deg of forward pitch.
+  # Pitch inertia of bike + rider about their centre of mass: the Whipple benchmark bicycle
+  # (Meijaard et al. 2007, Proc. R. Soc. A 463) has I_yy = 11 kg m^2 for its rear frame with the
+  # rider (85 kg), i.e. a radius of gyration of 0.36 m; scaled to 108.8 kg: 14 kg m^2.
+  # Sensitivity (25 km/h, dry, 70 bar, ABS off): see README "Two-wheel pitch model".
+  pitch_inertia_kgm2: 14.0
+  rear_wheel_inertia_kgm2: 0.157    # taken equal to the front's J_omega (benchmark rear wheel: 0.12)
+  # Drag of the rear hub (bearings, freewheel) on a lifted, unbraked rear wheel: an estimate of
+  # the order of a hub's no-load drag (0.02-0.1 N m); it only sets how fast a lifted rear wheel
+  # spins down (0.05 N m / 0.157 kg m^2 = 0.3 rad/s^2, i.e. it hardly does within a stop).
+  rear_bearing_torque_nm: 0.05
 suspension:
   spring_stiffness_npm: 13341.0     # k_s
   damping_nspm: 2000.0              # c_s

@@ -9,6 +9,9 @@ road_class: A                       # ISO 8608 class A (urban), as in the thesis
 surface: wet                        # default surface of a single run
 seed: 0                             # road-profile and sensor-noise seed
 rear_sensor: true                   # the bike has a rear wheel-speed sensor (false: front only)
+# plant model: two_wheel (rear wheel, its load and lift-off, pitch about the front contact,
+# pitch-over; issue 11) or single_wheel (the thesis's front-wheel model: thesis comparison)
+model: two_wheel
 # plant integration steps per control period, per surface; each was checked by halving the step
 # (test_bike_dynamics.py::test_step_halving_converges, bench/bench_plant.py prints the table)
 substeps_per_period:

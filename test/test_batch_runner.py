@@ -9,14 +9,14 @@ import pytest
 from ebike_abs_controller.config import ConfigError
 from ebike_abs_controller.controller import load_controller_settings
 from ebike_abs_controller.gain_table import load_gain_table
-from ebike_abs_plant.wheel_speed_sensor import load_sensor_params, rear_sensor_seed
+from ebike_abs_plant.wheel_speed_sensor import rear_sensor_seed
 from ebike_abs_tuner.batch_runner import TRACE_CHANNELS, BatchRunner, PlantModel
 
 
 @pytest.fixture(scope='module')
 def runner() -> BatchRunner:
-    # thesis comparison: the ideal sensor the round-1 gains were tuned with
-    return BatchRunner(PlantModel.load(sensor=load_sensor_params(mode='ideal')))
+    # thesis comparison: the ideal sensor the round-1 gains were tuned with, single-wheel model
+    return BatchRunner(PlantModel.thesis())
 
 
 @pytest.fixture(scope='module')
@@ -125,9 +125,11 @@ def test_plant_step_refinement_barely_changes_a_closed_loop_stop(runner):
 
 def test_rear_sensor_measures_the_rear_wheel(tone_runner):
     assert tone_runner.model.sensor.mode == 'tone_wheel' and tone_runner.model.sensor.edge_jitter_s
-    wet = tone_runner.model.simulation.default_scenario.with_changes(surface='wet')
-    none = load_controller_settings(surface='wet').controller_params('none')
-    result = tone_runner.run([wet, wet.with_changes(rear_sensor=False)], [none], record=True)
+    # snow: the two-wheel model's rear wheel stays on the ground and rolls with the bike
+    snow = tone_runner.model.simulation.default_scenario.with_changes(surface='snow')
+    assert snow.model == 'two_wheel'
+    none = load_controller_settings(surface='snow').controller_params('none')
+    result = tone_runner.run([snow, snow.with_changes(rear_sensor=False)], [none], record=True)
     with_rear, without_rear = result.trace(0), result.trace(1)
     radius = tone_runner.model.bike.vehicle.rear_wheel_radius_m
     np.testing.assert_allclose(
@@ -183,3 +185,32 @@ def test_mu_jump_changes_the_tyre_under_the_front_contact(runner):
     # ice -> wet: slow on the ice, then the wet road's grip
     decel = -np.gradient(up['speed_mps'], up['time_s'])
     assert decel[up['position_m'] < 1.9].max() < 1.0 < decel[up['position_m'] > 2.3].mean()
+
+
+def test_two_wheel_dry_stop_without_abs_pitches_over(tone_runner):
+    default = tone_runner.model.simulation.default_scenario.with_changes(road_class='flat')
+    dry = default.with_changes(surface='dry')
+    none = load_controller_settings(surface='dry').controller_params('none')
+    result = tone_runner.run([dry, dry.with_changes(model='single_wheel')], [none], record=True)
+    two, single = result.episode(0), result.episode(1)
+    assert two['pitch_over'] and result.pitch_over.tolist() == [True, False]
+    assert two['max_pitch_deg'] == pytest.approx(36.87, abs=0.2)
+    assert two['max_rear_lift_m'] > 0.7 and two['rear_lift_time_s'] > 0.3
+    # the stop speed is reached in the air; the rider goes over the bars after it
+    assert two['stopped'] and two['end_time_s'] > two['stop_time_s']
+    assert single['max_pitch_deg'] == 0.0 and single['rear_lift_time_s'] == 0.0
+    assert single['braking_distance_m'] == pytest.approx(3.94, rel=0.02)  # round 1 / thesis
+    trace = result.trace(0)
+    lifted = trace['pitch_angle_rad'] > 0.0
+    assert np.all(trace['rear_normal_force_n'][lifted] == 0.0)
+    # a lifted, unbraked rear wheel only spins down by its bearing drag (0.3 rad/s^2)
+    rear = trace['rear_wheel_speed_radps'][lifted]
+    lift_time_s = trace['time_s'][lifted]
+    assert np.all(np.diff(rear) <= 0.0)
+    spin_down = (rear[0] - rear[-1]) / (lift_time_s[-1] - lift_time_s[0])
+    assert 0.1 < spin_down < 1.0
+    radius = tone_runner.model.bike.vehicle.rear_wheel_radius_m
+    assert rear[-1] > 2.0 * trace['speed_mps'][lifted][-1] / radius
+    # so the rear sensor keeps measuring it
+    measured = trace['measured_rear_wheel_speed_radps'][lifted]
+    assert np.all(np.abs(measured[20:] / rear[20:] - 1.0) < 0.02)

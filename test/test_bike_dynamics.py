@@ -41,6 +41,8 @@ TRACE_NAMES = (
     'pressure_bar',
     'fz_n',
     'fx_n',
+    'rear_fz_n',
+    'pitch_rad',
 )
 
 
@@ -91,13 +93,17 @@ def brake(
     lever_rise_time_s: float = 0.0,
     max_duration_s: float = 20.0,
     pattern: Pattern | None = None,
+    two_wheel: bool = False,
 ) -> BrakingRun:
-    """One episode on the cores; ``pattern`` None is plain braking (APPLY, no ABS)."""
+    """One episode on the cores; ``pattern`` None is plain braking (APPLY, no ABS).
+
+    ``two_wheel``: the pitch model (default: the thesis's single wheel).
+    """
     period = models.simulation.control_period_s
     substeps = substeps or models.simulation.substeps(surface)
     profile = generate_profile(road_class, seed, models.road, models.road_psd_m3)[None, :]
     tyre = segment_table([(surface, ())], models.tyres)
-    params = models.bike.as_array()
+    params = models.bike.as_array(two_wheel=two_wheel)
     state = bd.initial_state(
         np.array([initial_speed_kmh / KMH_PER_MPS]),
         models.bike.vehicle.wheel_radius_m,
@@ -114,7 +120,8 @@ def brake(
 
     def sample(time_s: float) -> tuple[float, ...]:
         values = (row[bd.S_SPEED], row[bd.S_WHEEL_SPEED], row[bd.S_RELAXED_SLIP])
-        return (time_s, *values, row[bd.S_PRESSURE], outputs[0, bd.O_FZ], outputs[0, bd.O_FX])
+        forces = (outputs[0, bd.O_FZ], outputs[0, bd.O_FX], outputs[0, bd.O_REAR_FZ])
+        return (time_s, *values, row[bd.S_PRESSURE], *forces, row[bd.S_PITCH])
 
     k = 0
     distance = row[bd.S_POSITION]
@@ -142,12 +149,19 @@ def brake(
             substeps,
         )
         k += 1
+        if bd.pitched_over(row, params):
+            break
+        if stopped:
+            if not bd.rear_lifted(row):
+                break
+            continue  # two-wheel: stopped with the rear in the air: until it lands or goes over
         distance = row[bd.S_POSITION]
         if row[bd.S_SPEED] <= stop_mps:
             fraction = (previous_speed - stop_mps) / max(previous_speed - row[bd.S_SPEED], 1e-12)
             distance = previous_position + fraction * (row[bd.S_POSITION] - previous_position)
             stopped = True
-            break
+            if not bd.rear_lifted(row):
+                break
     rows.append(sample(k * period))
     trace = dict(zip(TRACE_NAMES, np.array(rows).T, strict=True))
     return BrakingRun(
@@ -265,6 +279,72 @@ def test_rear_wheel_rolls_with_the_bike_in_the_single_wheel_model(models):
 def test_pitch_limit_of_table_2_3(models):
     # g (1 - lambda) L / h_G = 9.8 * 0.625 * 1.2 / 1.0 (issue 11)
     assert models.bike.pitch_limit_mps2 == pytest.approx(7.35, abs=1e-12)
+    # the centre of mass 0.75 m behind and 1.0 m above the front contact: over it at 36.87 deg
+    assert math.degrees(models.bike.pitch_over_angle_rad) == pytest.approx(36.8699, abs=1e-4)
+
+
+def test_two_wheel_static_loads_of_table_2_3(models):
+    run = brake(models, 'dry', lever_pressure_bar=0.0, max_duration_s=0.05, two_wheel=True)
+    weight = 108.8 * 9.8
+    assert run.trace['fz_n'][0] == pytest.approx(weight * 0.375, abs=1e-9)  # 399.84 N
+    assert run.trace['rear_fz_n'][0] == pytest.approx(weight * 0.625, abs=1e-9)  # 666.40 N
+    np.testing.assert_allclose(run.trace['fz_n'] + run.trace['rear_fz_n'], weight, rtol=1e-4)
+    assert np.all(run.trace['pitch_rad'] == 0.0)
+
+
+def test_two_wheel_steady_braking_below_the_limit_keeps_the_rear_down(models):
+    # 30 bar on dry from 50 km/h: ~5 m/s^2, below the 7.35 m/s^2 pitch limit
+    run = brake(
+        models,
+        'dry',
+        initial_speed_kmh=50.0,
+        lever_pressure_bar=30.0,
+        stop_speed_kmh=5.0,
+        two_wheel=True,
+    )
+    trace, vehicle = run.trace, models.bike.vehicle
+    assert run.stopped and np.all(trace['pitch_rad'] == 0.0)
+    accel = np.gradient(trace['speed_mps'], trace['time_s'])
+    steady = (trace['time_s'] > 1.2) & (trace['time_s'] < trace['time_s'][-1] - 0.05)
+    assert steady.sum() > 500 and (-accel[steady]).min() > 4.0
+    quasi_static = models.bike.static_rear_load_n - (
+        vehicle.cog_height_m * vehicle.total_mass_kg * (-accel) / vehicle.wheelbase_m
+    )
+    np.testing.assert_allclose(trace['rear_fz_n'][steady], quasi_static[steady], rtol=1e-6)
+    assert trace['rear_fz_n'][steady].min() > 200.0
+    # below the limit the two-wheel model is the single-wheel one, bit for bit
+    single = brake(
+        models, 'dry', initial_speed_kmh=50.0, lever_pressure_bar=30.0, stop_speed_kmh=5.0
+    )
+    assert single.distance_m == run.distance_m
+    np.testing.assert_array_equal(single.trace['speed_mps'], trace['speed_mps'])
+
+
+def test_two_wheel_step_above_the_limit_lifts_the_rear_and_pitches_over(models):
+    # a 70 bar step on dry without ABS: the front brake alone decelerates beyond 7.35 m/s^2;
+    # the rider keeps braking below 8 km/h (stop_speed 0) and goes over the handlebars
+    run = brake(models, 'dry', stop_speed_kmh=0.0, max_duration_s=3.0, two_wheel=True)
+    trace = run.trace
+    lifted = trace['pitch_rad'] > 0.0
+    first = int(np.argmax(lifted))
+    accel = np.gradient(trace['speed_mps'], trace['time_s'])
+    # the rear lifts when its quasi-static load reaches zero, at the pitch limit
+    assert trace['rear_fz_n'][first - 1] < 10.0 and np.all(trace['rear_fz_n'][lifted] == 0.0)
+    assert -accel[first - 5] == pytest.approx(models.bike.pitch_limit_mps2, rel=0.03)
+    assert trace['pitch_rad'][-1] >= models.bike.pitch_over_angle_rad
+    assert np.all(np.diff(trace['pitch_rad'][first:]) > 0.0)  # it never came back
+    assert trace['time_s'][-1] < 2.0  # it ended there, long before the 3 s
+    # the single-wheel model cannot see it
+    single = brake(models, 'dry', stop_speed_kmh=0.0, max_duration_s=3.0)
+    assert np.all(single.trace['pitch_rad'] == 0.0)
+
+
+@pytest.mark.parametrize('surface', ['snow', 'ice'])
+def test_two_wheel_equals_single_wheel_where_the_tyre_limits(models, surface):
+    two = brake(models, surface, two_wheel=True)
+    single = brake(models, surface)
+    assert two.distance_m == single.distance_m
+    assert np.all(two.trace['pitch_rad'] == 0.0)
 
 
 def test_free_rolling_keeps_speed(models):

@@ -2,8 +2,8 @@
 
 On wet, ABS on (the shipped gain table) keeps the slip away from -1 and stops shorter than ABS off,
 which locks the wheel; on dry at 70 bar the controller never releases (thesis section 3.3.1).
-Thesis comparison: the ideal wheel-speed sensor the round-1 gains were tuned with (the tone wheel
-is the default).
+Thesis comparison: the ideal wheel-speed sensor the round-1 gains were tuned with and the
+single-wheel model (the defaults are the tone wheel and the two-wheel pitch model).
 """
 
 import numpy as np
@@ -17,7 +17,7 @@ RELEASE = 2
 
 @pytest.fixture(scope='module')
 def default_scenario():
-    return load_simulation_settings().default_scenario
+    return load_simulation_settings().default_scenario.with_changes(model='single_wheel')
 
 
 def run(scenario, controller, tmp_path):

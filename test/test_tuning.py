@@ -8,7 +8,6 @@ import pytest
 
 from ebike_abs_controller.controller import load_controller_settings
 from ebike_abs_controller.gain_table import load_gain_table
-from ebike_abs_plant.wheel_speed_sensor import load_sensor_params
 from ebike_abs_tuner import simulate, tune
 from ebike_abs_tuner.batch_runner import BatchRunner, PlantModel
 from ebike_abs_tuner.tuning import CandidateFitness, load_tuning_config, tune_surface
@@ -16,8 +15,8 @@ from ebike_abs_tuner.tuning import CandidateFitness, load_tuning_config, tune_su
 
 @pytest.fixture(scope='module')
 def runner() -> BatchRunner:
-    # thesis comparison: the ideal sensor the round-1 gains were tuned with
-    return BatchRunner(PlantModel.load(sensor=load_sensor_params(mode='ideal')))
+    # thesis comparison: the ideal sensor the round-1 gains were tuned with, single-wheel model
+    return BatchRunner(PlantModel.thesis())
 
 
 def short_config(seed: int = 0):
@@ -89,7 +88,9 @@ def test_tune_cli_refuses_unknown_surface(tmp_path, capsys):
 
 
 def test_simulate_json_has_the_documented_keys(capsys):
-    assert simulate.main(['--surface', 'dry', '--abs', 'off', '--road', 'flat', '--json']) == 0
+    # thesis comparison: the single-wheel model (two-wheel: the dry stop pitches over)
+    argv = ['--surface', 'dry', '--abs', 'off', '--road', 'flat', '--model', 'single_wheel']
+    assert simulate.main([*argv, '--json']) == 0
     result = json.loads(capsys.readouterr().out)
     for key in (
         'braking_distance_m',

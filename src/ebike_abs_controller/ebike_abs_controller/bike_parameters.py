@@ -34,6 +34,9 @@ class VehicleParams:
     rolling_torque_nm: float = bounded(0.0)
     axle_damping_nms: float = bounded(0.0)
     torque_smoothing_radps: float = bounded(0.0, strict_min=True)
+    pitch_inertia_kgm2: float = bounded(0.0, strict_min=True)
+    rear_wheel_inertia_kgm2: float = bounded(0.0, strict_min=True)
+    rear_bearing_torque_nm: float = bounded(0.0)
 
 
 @dataclass(frozen=True)
@@ -85,6 +88,19 @@ def pitch_limit_deceleration(
     return gravity_mps2 * (1.0 - front_weight_fraction) * wheelbase_m / cog_height_m
 
 
+def pitch_over_angle(
+    front_weight_fraction: float, wheelbase_m: float, cog_height_m: float
+) -> float:
+    """Pitch angle [rad] of no return: the centre of mass passes over the front contact.
+
+    The centre of mass lies ``d = (1 - lambda) L`` behind and ``h`` above the front contact;
+    pitched forward by theta about that contact its horizontal distance behind it is
+    ``d cos(theta) - h sin(theta)``, zero at ``atan(d / h)`` (table 2.3: 36.9 deg). Beyond it
+    gravity pitches the bike further over even without braking.
+    """
+    return math.atan2((1.0 - front_weight_fraction) * wheelbase_m, cog_height_m)
+
+
 # indices into BikeParams.as_array()
 P_MASS = 0
 P_GRAVITY = 1
@@ -105,7 +121,11 @@ P_RELAXATION = 15
 P_PRESSURE_RATE = 16
 P_TORQUE_PER_BAR = 17
 P_REAR_RADIUS = 18
-BIKE_PARAM_COUNT = 19
+P_PITCH_INERTIA = 19
+P_REAR_INERTIA = 20
+P_REAR_BEARING_TORQUE = 21
+P_TWO_WHEEL = 22  # 1.0: the two-wheel pitch model (issue 11), 0.0: the thesis's single wheel
+BIKE_PARAM_COUNT = 23
 
 
 @dataclass(frozen=True)
@@ -136,8 +156,18 @@ class BikeParams:
             v.gravity_mps2, v.front_weight_fraction, v.wheelbase_m, v.cog_height_m
         )
 
-    def as_array(self) -> np.ndarray:
-        """Parameters as the float64 vector of shape (BIKE_PARAM_COUNT,) the kernels read."""
+    @property
+    def pitch_over_angle_rad(self) -> float:
+        """Pitch angle at which the centre of mass passes over the front contact: atan(d / h)."""
+        v = self.vehicle
+        return pitch_over_angle(v.front_weight_fraction, v.wheelbase_m, v.cog_height_m)
+
+    def as_array(self, two_wheel: bool = False) -> np.ndarray:
+        """Parameters as the float64 vector of shape (BIKE_PARAM_COUNT,) the kernels read.
+
+        ``two_wheel`` selects the plant's two-wheel pitch model (default: the thesis's single
+        front wheel).
+        """
         v, s, b = self.vehicle, self.suspension, self.brake
         values = np.zeros(BIKE_PARAM_COUNT)
         values[P_MASS] = v.total_mass_kg
@@ -159,6 +189,10 @@ class BikeParams:
         values[P_PRESSURE_RATE] = b.pressure_rate_barps
         values[P_TORQUE_PER_BAR] = b.torque_per_bar_nm
         values[P_REAR_RADIUS] = v.rear_wheel_radius_m
+        values[P_PITCH_INERTIA] = v.pitch_inertia_kgm2
+        values[P_REAR_INERTIA] = v.rear_wheel_inertia_kgm2
+        values[P_REAR_BEARING_TORQUE] = v.rear_bearing_torque_nm
+        values[P_TWO_WHEEL] = 1.0 if two_wheel else 0.0
         return values
 
 

@@ -1,17 +1,43 @@
-"""Front-wheel braking dynamics of the e-bike: the 9-state model of thesis chapter 2.
+"""Braking dynamics of the e-bike: the 9-state model of thesis chapter 2, and a pitch model.
 
 State (eq. 2.1), one row per episode, columns ``S_*``::
 
     x, v_x, omega, z_s, z_u, v_s, v_u, kappa (relaxed slip), P_caliper, wheel angle,
-    rear wheel speed, rear wheel angle
+    rear wheel speed, rear wheel angle, pitch angle, pitch rate
 
 The wheel angle (the integral of omega) is not one of the thesis's 9 states; it is carried along
-because a tone-wheel sensor sees the wheel's angle, not its speed. The rear wheel is not in the
-thesis either: in this single-wheel model only the front brake acts and the rear wheel rolls with
-the bike, unbraked and without slip, so its speed is ``v_x / R_rear`` and its angle ``x / R_rear``
-(``rear_wheel_radius_m`` of ``config/bike.yaml``). Both only feed the rear wheel-speed sensor;
-nothing in the front-wheel dynamics reads them. The rear normal load (output ``O_REAR_FZ``) is the
-quasi-static ``m g (1 - lambda) - dF_z`` of eq. 2.8, floored at 0.
+because a tone-wheel sensor sees the wheel's angle, not its speed. Two models (``P_TWO_WHEEL`` of
+the parameter vector, ``Scenario.model``):
+
+``single_wheel`` (the thesis, bit for bit)
+    Only the front brake acts and the rear wheel rolls with the bike, unbraked and without slip:
+    its speed is ``v_x / R_rear`` and its angle ``x / R_rear`` (``rear_wheel_radius_m``). It only
+    feeds the rear wheel-speed sensor. The rear normal load (output ``O_REAR_FZ``) is the
+    quasi-static ``m g (1 - lambda) - dF_z`` of eq. 2.8, floored at 0; the bike does not pitch.
+``two_wheel`` (issue 11)
+    The same while the rear wheel is on the ground (eq. 2.8 is the quasi-static pitch balance of
+    the two contacts). When that balance would need a negative rear load, i.e. beyond the
+    deceleration ``g (1 - lambda) L / h_G``, the rear lifts and bike + rider (one rigid body of
+    mass m, pitch inertia ``I_G`` about the centre of mass G) rotate forward by theta about the
+    front contact P. G lies ``c2 = d cos(theta) - h sin(theta)`` behind and
+    ``c1 = d sin(theta) + h cos(theta)`` above P (``d = (1 - lambda) L``). With the front tyre
+    force F_x at P, Newton for G's horizontal motion and the moment balance about P (in P's frame,
+    which decelerates at ``a_P = dv_x/dt``; P's vertical motion is neglected) give::
+
+        theta'' = (-m g c2 - c1 F_x + m c1 c2 theta'^2) / (I_G + m c2^2)
+        a_P     = F_x / m - c1 theta'' - c2 theta'^2
+
+    (at theta = 0 the rear lifts exactly when ``-F_x h > m g d``, eq. 2.8's zero rear load). The
+    front load the suspension carries is the whole weight plus G's vertical acceleration,
+    ``dF_z = m g (1 - lambda) + m (c2 theta'' - c1 theta'^2)`` (continuous at lift-off). The rear
+    contact is ``L sin(theta)`` above the road (``O_REAR_LIFT``); landing is plastic (theta and its
+    rate reset to 0). A lifted, unbraked rear wheel spins down by its axle damping and bearing
+    drag only (``J_r omega_r' = -b_r omega_r - M_b tanh(omega_r / omega_s)``); on the ground it
+    rolls with the bike. The point of no return is theta = ``atan(d / h)``
+    (:func:`ebike_abs_controller.bike_parameters.pitch_over_angle`), G above P: the episode has
+    pitched over (:func:`pitched_over`) and is not advanced further. A bike that comes to rest
+    with its rear in the air keeps rotating about the (now fixed) front contact,
+    ``(I_G + m (d^2 + h^2)) theta'' = -m g c2``, until the rear lands or it pitches over.
 
 Sign convention (the thesis mixes signs; this is the one used throughout the project):
 
@@ -59,8 +85,11 @@ from ebike_abs_controller.bike_parameters import (
     P_GRAVITY,
     P_INERTIA,
     P_MASS,
+    P_PITCH_INERTIA,
     P_PRESSURE_RATE,
     P_RADIUS,
+    P_REAR_BEARING_TORQUE,
+    P_REAR_INERTIA,
     P_REAR_RADIUS,
     P_RELAXATION,
     P_ROLLING_TORQUE,
@@ -69,6 +98,7 @@ from ebike_abs_controller.bike_parameters import (
     P_SPRUNG_MASS,
     P_STATIC_LOAD,
     P_TORQUE_PER_BAR,
+    P_TWO_WHEEL,
     P_TYRE_STIFFNESS,
     P_UNSPRUNG_MASS,
     P_WHEELBASE,
@@ -92,7 +122,9 @@ S_PRESSURE = 8
 S_WHEEL_ANGLE = 9
 S_REAR_WHEEL_SPEED = 10
 S_REAR_WHEEL_ANGLE = 11
-STATE_COUNT = 12
+S_PITCH = 12  # forward pitch about the front contact (rear up), rad
+S_PITCH_RATE = 13
+STATE_COUNT = 14
 
 # derived-output columns
 O_KINEMATIC_SLIP = 0
@@ -104,7 +136,8 @@ O_ROAD_HEIGHT = 5
 O_ACCELERATION = 6
 O_REAR_FZ = 7
 O_PEAK_FRICTION = 8
-OUTPUT_COUNT = 9
+O_REAR_LIFT = 9
+OUTPUT_COUNT = 10
 
 SPEED_FLOOR_MPS = 0.1  # denominators of slip and tau never go below this
 
@@ -137,6 +170,51 @@ def initial_state(
 def kinematic_slip(wheel_speed_radps: float, speed_mps: float, radius_m: float) -> float:
     """Eq. 2.9, ``(omega R - v_x) / v_x``, with v_x floored at SPEED_FLOOR_MPS."""
     return (wheel_speed_radps * radius_m - speed_mps) / max(speed_mps, SPEED_FLOOR_MPS)
+
+
+@njit
+def rear_lifted(state_row) -> bool:
+    """The rear wheel is off the ground (two-wheel model): pitched forward or pitching up."""
+    return state_row[S_PITCH] > 0.0 or state_row[S_PITCH_RATE] > 0.0
+
+
+@njit
+def pitched_over(state_row, params) -> bool:
+    """The centre of mass has passed over the front contact (the point of no return)."""
+    front_fraction = params[P_STATIC_LOAD] / (params[P_MASS] * params[P_GRAVITY])
+    rear_distance = (1.0 - front_fraction) * params[P_WHEELBASE]
+    return state_row[S_PITCH] >= math.atan2(rear_distance, params[P_COG_HEIGHT])
+
+
+@njit
+def _pitch_balance(state_row, fx, params):
+    """Two-wheel model: (a_P, dF_z, theta'') for front tyre force ``fx`` (module docstring)."""
+    mass = params[P_MASS]
+    weight = mass * params[P_GRAVITY]
+    height = params[P_COG_HEIGHT]
+    rear_distance = (1.0 - params[P_STATIC_LOAD] / weight) * params[P_WHEELBASE]
+    theta = state_row[S_PITCH]
+    rate = state_row[S_PITCH_RATE]
+    up = rear_distance * math.sin(theta) + height * math.cos(theta)  # c1
+    behind = rear_distance * math.cos(theta) - height * math.sin(theta)  # c2
+    if state_row[S_SPEED] <= 0.0:
+        # at rest: the front contact holds (static friction), gravity alone acts about it
+        if not rear_lifted(state_row):
+            return 0.0, 0.0, 0.0
+        pivot_inertia = params[P_PITCH_INERTIA] + mass * (rear_distance**2 + height**2)
+        pitch_accel = -weight * behind / pivot_inertia
+        transfer = weight - params[P_STATIC_LOAD] + mass * (behind * pitch_accel - up * rate * rate)
+        return 0.0, transfer, pitch_accel
+    pitch_accel = (-weight * behind - up * fx + mass * up * behind * rate * rate) / (
+        params[P_PITCH_INERTIA] + mass * behind * behind
+    )
+    if not rear_lifted(state_row) and pitch_accel <= 0.0:
+        # both wheels on the ground: eq. 2.3 and eq. 2.8
+        accel = fx / mass
+        return accel, height * mass * (-accel) / params[P_WHEELBASE], 0.0
+    accel = fx / mass - up * pitch_accel - behind * rate * rate
+    transfer = weight - params[P_STATIC_LOAD] + mass * (behind * pitch_accel - up * rate * rate)
+    return accel, transfer, pitch_accel
 
 
 @njit
@@ -184,6 +262,10 @@ def state_derivative(
     torque = params[P_TORQUE_PER_BAR] * pressure
     accel = fx / params[P_MASS] if speed > 0.0 else 0.0
     load_transfer = params[P_COG_HEIGHT] * params[P_MASS] * (-accel) / params[P_WHEELBASE]
+    two_wheel = params[P_TWO_WHEEL] > 0.5
+    pitch_accel = 0.0
+    if two_wheel and (speed > 0.0 or rear_lifted(state_row)):
+        accel, load_transfer, pitch_accel = _pitch_balance(state_row, fx, params)
     radius = params[P_RADIUS]
     inertia = params[P_INERTIA]
 
@@ -216,6 +298,13 @@ def state_derivative(
     derivative[S_WHEEL_ANGLE] = omega
     derivative[S_REAR_WHEEL_SPEED] = accel / params[P_REAR_RADIUS]
     derivative[S_REAR_WHEEL_ANGLE] = speed / params[P_REAR_RADIUS]
+    derivative[S_PITCH] = state_row[S_PITCH_RATE]
+    derivative[S_PITCH_RATE] = pitch_accel
+    if two_wheel:
+        rear_omega = state_row[S_REAR_WHEEL_SPEED]
+        derivative[S_REAR_WHEEL_ANGLE] = rear_omega
+        if rear_lifted(state_row):
+            derivative[S_REAR_WHEEL_SPEED] = _free_rear_wheel_accel(rear_omega, params)
 
     tyre_slope = max(friction_slope(relaxed, tyre), 0.0) * fz * radius * radius / slip_speed
     stiffness = (
@@ -224,6 +313,15 @@ def state_derivative(
         + tyre_slope
     ) / inertia
     return fx, fz, load_transfer, road, stiffness
+
+
+@njit
+def _free_rear_wheel_accel(rear_omega, params):
+    """Spin-down of a lifted, unbraked rear wheel: axle damping and bearing drag only."""
+    drag = params[P_AXLE_DAMPING] * rear_omega + params[P_REAR_BEARING_TORQUE] * math.tanh(
+        rear_omega / params[P_SMOOTHING]
+    )
+    return -drag / params[P_REAR_INERTIA]
 
 
 @njit
@@ -269,12 +367,29 @@ def _substep(
     state_row[S_RELAXED_SLIP] = target + (relaxed - target) * decay
     state_row[S_SPEED] = new_speed
     state_row[S_WHEEL_SPEED] = new_omega
-    # rear wheel: rolls with the bike (single-wheel model, unbraked, no slip)
-    state_row[S_REAR_WHEEL_SPEED] = new_speed / p[P_REAR_RADIUS]
-    state_row[S_REAR_WHEEL_ANGLE] = state_row[S_POSITION] / p[P_REAR_RADIUS]
     state_row[S_PRESSURE] = caliper_pressure_step(
         state_row[S_PRESSURE], lever_bar, hold_open, release_open, p[P_PRESSURE_RATE], h
     )
+    if p[P_TWO_WHEEL] <= 0.5:
+        # rear wheel: rolls with the bike (single-wheel model, unbraked, no slip)
+        state_row[S_REAR_WHEEL_SPEED] = new_speed / p[P_REAR_RADIUS]
+        state_row[S_REAR_WHEEL_ANGLE] = state_row[S_POSITION] / p[P_REAR_RADIUS]
+        return
+    # pitch: symplectic Euler; a rear wheel coming down lands (plastic contact)
+    rate = state_row[S_PITCH_RATE] + h * derivative[S_PITCH_RATE]
+    pitch = state_row[S_PITCH] + h * rate
+    if pitch <= 0.0:
+        pitch = 0.0
+        rate = 0.0
+    state_row[S_PITCH] = pitch
+    state_row[S_PITCH_RATE] = rate
+    rear_omega = state_row[S_REAR_WHEEL_SPEED]
+    if pitch > 0.0:
+        new_rear_omega = rear_omega + h * _free_rear_wheel_accel(rear_omega, p)
+    else:
+        new_rear_omega = new_speed / p[P_REAR_RADIUS]  # on the ground: rolls with the bike
+    state_row[S_REAR_WHEEL_ANGLE] += 0.5 * h * (rear_omega + new_rear_omega)
+    state_row[S_REAR_WHEEL_SPEED] = new_rear_omega
 
 
 @njit
@@ -298,10 +413,10 @@ def update_outputs(i, state, outputs, surfaces, road_profiles, road_spacing_m, p
     outputs[i, O_TORQUE] = params[P_TORQUE_PER_BAR] * row[S_PRESSURE]
     outputs[i, O_ROAD_HEIGHT] = road
     outputs[i, O_ACCELERATION] = derivative[S_SPEED]
-    outputs[i, O_REAR_FZ] = max(
-        0.0, params[P_MASS] * params[P_GRAVITY] - params[P_STATIC_LOAD] - load_transfer
-    )
+    rear_load = params[P_MASS] * params[P_GRAVITY] - params[P_STATIC_LOAD] - load_transfer
+    outputs[i, O_REAR_FZ] = 0.0 if rear_lifted(row) else max(0.0, rear_load)
     outputs[i, O_PEAK_FRICTION] = segment.peak_friction
+    outputs[i, O_REAR_LIFT] = params[P_WHEELBASE] * math.sin(row[S_PITCH])
 
 
 @njit
@@ -322,10 +437,12 @@ def advance_episode(
     """Advance episode ``i`` over one control period of ``substeps`` equal steps.
 
     The inputs (lever pressure, valve states) are held over the period, as the lock-step graph
-    and the batch runner both do. A bike at rest stays at rest.
+    and the batch runner both do. A bike at rest with both wheels down, or pitched over, stays
+    so; one that came to rest with its rear wheel in the air goes on pitching about the front
+    contact until the rear lands or it pitches over.
     """
     row = state[i]
-    if row[S_SPEED] > 0.0:
+    if (row[S_SPEED] > 0.0 or rear_lifted(row)) and not pitched_over(row, params):
         h = period_s / substeps
         derivative = np.empty(STATE_COUNT)
         for _ in range(substeps):
@@ -341,7 +458,7 @@ def advance_episode(
                 h,
                 derivative,
             )
-            if row[S_SPEED] <= 0.0:
+            if (row[S_SPEED] <= 0.0 and not rear_lifted(row)) or pitched_over(row, params):
                 break
     update_outputs(i, state, outputs, surfaces, road_profiles, spacing, params)
 

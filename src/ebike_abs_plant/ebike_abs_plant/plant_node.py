@@ -103,6 +103,7 @@ from ebike_abs_plant.road import (
 from ebike_abs_plant.road_surface import format_mu_jumps, parse_mu_jumps, segment_table
 from ebike_abs_plant.scenario import (
     KMH_PER_MPS,
+    MODELS,
     Scenario,
     SimulationSettings,
     lever_pressure_at,
@@ -127,6 +128,8 @@ SCENARIO_DESCRIPTIONS = {
     'lever_rise_time_s': 'lever pressure ramp time from 0 to the target, s (0 = step)',
     'stop_speed_kmh': 'the episode ends at or below this speed, km/h (below initial_speed_kmh)',
     'max_duration_s': 'the episode ends at this simulated time, s (> 0)',
+    'model': 'plant model: two_wheel (rear wheel, rear lift-off, pitch about the front contact, '
+    "pitch-over ends the episode) or single_wheel (the thesis's front-wheel model)",
 }
 MU_JUMPS = 'mu_jumps'
 MU_JUMPS_DESCRIPTION = (
@@ -247,7 +250,7 @@ class PlantEpisode:
         # valve states integrated over the last period: before step 0 the modulator is at rest
         self.hold_valve_open = True
         self.release_valve_open = False
-        self._params = models.bike.as_array()
+        self._params = models.bike.as_array(two_wheel=scenario.two_wheel)
         self._surfaces = segment_table([(scenario.surface, scenario.mu_jumps)], models.tyres)
         self._road_spacing_m = models.road.spacing_m
         self._profiles = generate_profile(
@@ -288,9 +291,19 @@ class PlantEpisode:
         return bool(self.state[0, bd.S_SPEED] <= self.scenario.stop_speed_mps)
 
     @property
+    def pitched_over(self) -> bool:
+        """The centre of mass passed over the front contact (two-wheel model)."""
+        return bool(bd.pitched_over(self.state[0], self._params))
+
+    @property
     def finished(self) -> bool:
-        """Stop speed reached or maximum duration elapsed (``k T >= max_duration_s``)."""
-        return self.stopped or self.step >= self.max_steps
+        """Stop speed reached with both wheels down, pitched over, or max duration elapsed.
+
+        As in the batch runner, a stop speed reached with the rear wheel in the air (two-wheel
+        model) goes on until the rear lands or the bike pitches over.
+        """
+        landed = not bd.rear_lifted(self.state[0])
+        return (self.stopped and landed) or self.pitched_over or self.step >= self.max_steps
 
     def advance(self, hold_valve_open: bool, release_valve_open: bool) -> None:
         """Advance from state k to k+1 (eq. 2.1-2.16, :func:`bike_dynamics.advance_episode`).
@@ -351,14 +364,14 @@ class PlantEpisode:
             hold_valve_open=self.hold_valve_open,
             release_valve_open=self.release_valve_open,
             finished=self.finished,
-            # single-wheel model: the rear wheel rolls with the bike, the bike does not pitch
+            # rear wheel and pitch (all 0 but the rear wheel in the single-wheel model)
             rear_wheel_speed_radps=float(state[bd.S_REAR_WHEEL_SPEED]),
             rear_wheel_angle_rad=float(state[bd.S_REAR_WHEEL_ANGLE]),
             rear_normal_force_n=float(outputs[bd.O_REAR_FZ]),
-            pitch_angle_rad=0.0,
-            pitch_rate_radps=0.0,
-            rear_lift_m=0.0,
-            pitched_over=False,
+            pitch_angle_rad=float(state[bd.S_PITCH]),
+            pitch_rate_radps=float(state[bd.S_PITCH_RATE]),
+            rear_lift_m=float(outputs[bd.O_REAR_LIFT]),
+            pitched_over=self.pitched_over,
             peak_friction=float(outputs[bd.O_PEAK_FRICTION]),
         )
 
@@ -399,7 +412,11 @@ class PlantNode(Node):
                 default,
                 SCENARIO_DESCRIPTIONS,
                 maxima={'seed': SEED_MAX},
-                choices={'surface': SURFACES, 'road_class': (FLAT, *ROAD_CLASSES)},
+                choices={
+                    'surface': SURFACES,
+                    'road_class': (FLAT, *ROAD_CLASSES),
+                    'model': MODELS,
+                },
             ),
             ParameterSpec(MU_JUMPS, format_mu_jumps(default.mu_jumps), MU_JUMPS_DESCRIPTION),
             *RUN_SPECS,
@@ -562,7 +579,8 @@ class PlantNode(Node):
         self._phase = Phase.RUNNING
         self._started_s = self._last_progress_s = time.monotonic()
         self.get_logger().info(
-            f'episode {self._episode_count} ({settings.mode}): {scenario.surface}'
+            f'episode {self._episode_count} ({settings.mode}, {scenario.model}): '
+            f'{scenario.surface}'
             + (f' (mu jumps {format_mu_jumps(scenario.mu_jumps)})' if scenario.mu_jumps else '')
             + ', road '
             f'{scenario.road_class}, seed {scenario.seed}, {scenario.initial_speed_kmh} -> '
@@ -658,7 +676,13 @@ class PlantNode(Node):
                 self._settings.retransmit_period_s, self._watchdog, clock=self._steady
             )
         wall_s = time.monotonic() - self._started_s
-        reason = 'stop speed reached' if episode.stopped else 'max duration elapsed'
+        reason = (
+            'stop speed reached'
+            if episode.stopped
+            else 'PITCHED OVER'
+            if episode.pitched_over
+            else 'max duration elapsed'
+        )
         self.get_logger().info(
             f'episode {self._episode_count} finished at step {episode.step} '
             f'(t = {episode.time_s:.3f} s, {reason}): braking distance '

@@ -5,7 +5,9 @@ lever pressure is a ramp from 0 to ``lever_pressure_bar`` over ``lever_rise_time
 0, as in the thesis) applied at t = 0. ``rear_sensor`` says whether the bike has a rear
 wheel-speed sensor (False: the controller gets no rear stream). ``mu_jumps`` changes the surface
 along the road: ``((x_m, surface), ...)``, the surface from each x on
-(:mod:`ebike_abs_plant.road_surface`; x increasing, > 0).
+(:mod:`ebike_abs_plant.road_surface`; x increasing, > 0). ``model`` is the plant model:
+``two_wheel`` (rear wheel and pitch, issue 11; the default of ``config/simulation.yaml``) or
+``single_wheel`` (the thesis's front wheel, reproducing it and round 1 exactly).
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ from ebike_abs_plant.road_surface import MuJumps, check_mu_jumps
 
 PACKAGE = 'ebike_abs_plant'
 KMH_PER_MPS = 3.6
+MODELS = ('two_wheel', 'single_wheel')
 
 
 @dataclass(frozen=True)
@@ -44,9 +47,12 @@ class Scenario:
     max_duration_s: float = bounded(0.0, 600.0, strict_min=True)
     rear_sensor: bool = True
     mu_jumps: MuJumps = ()
+    model: str = 'two_wheel'
 
     def __post_init__(self) -> None:
         check_ranges(self)
+        if self.model not in MODELS:
+            raise ConfigError(f'unknown plant model {self.model!r}; known: {list(MODELS)}')
         # a frozen dataclass: normalise YAML lists / "x:surface" strings once, here
         object.__setattr__(self, 'mu_jumps', check_mu_jumps(self.mu_jumps))
         if self.surface not in SURFACES:
@@ -65,6 +71,11 @@ class Scenario:
     def initial_speed_mps(self) -> float:
         """Initial speed in m/s."""
         return self.initial_speed_kmh / KMH_PER_MPS
+
+    @property
+    def two_wheel(self) -> bool:
+        """The two-wheel pitch model is selected."""
+        return self.model == 'two_wheel'
 
     @property
     def surfaces(self) -> tuple[str, ...]:

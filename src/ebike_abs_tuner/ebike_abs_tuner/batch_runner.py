@@ -15,13 +15,23 @@ node graph does in lock-step:
 The whole loop is one numba kernel whose outer loop over episodes runs on all cores
 (``prange``); each episode runs to its end independently. Episodes end at the stop speed (the
 crossing is interpolated linearly between two periods), at the end of an optional fixed window
-(thesis table 3.3: distance covered in 0.85 s), at the maximum duration, or earlier when the
-caller asks to cut hopeless ones short (locked for too long, or already beyond a distance no
-winner can have); a cut episode's distance is extrapolated at its mean deceleration so far.
+(thesis table 3.3: distance covered in 0.85 s), at the maximum duration, when the bike pitches
+over (two-wheel model: the centre of mass passes over the front contact; the distance is that
+covered until then, ``pitch_over`` is set and ``stopped`` is not), or earlier when the caller asks
+to cut hopeless ones short (locked for too long, or already beyond a distance no winner can have);
+a cut episode's distance is extrapolated at its mean deceleration so far. A two-wheel episode
+that reaches the stop speed with its rear wheel in the air goes on (same lever, same controller)
+until the rear lands or the bike pitches over: the distance and ``stop_time_s`` are those at the
+stop speed, ``end_time_s`` where it ended, and ``pitch_over`` says whether the rider went over.
+
+Each scenario selects its plant model (``Scenario.model``: ``two_wheel`` by default,
+``single_wheel`` for the thesis); :meth:`PlantModel.thesis` is the thesis's idealised setting
+(ideal sensor, single-wheel default scenario) for thesis comparisons.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -80,7 +90,11 @@ K_NEAR_LOCK_TIME_S = 8
 K_CUT_SHORT = 9
 K_END_TIME_S = 10
 K_END_SPEED_MPS = 11
-KPI_COUNT = 12
+K_PITCH_OVER = 12
+K_MAX_PITCH_DEG = 13
+K_MAX_REAR_LIFT_M = 14
+K_REAR_LIFT_TIME_S = 15
+KPI_COUNT = 16
 
 # trace channels (record=True)
 TRACE_CHANNELS = (
@@ -101,6 +115,9 @@ TRACE_CHANNELS = (
     'hold_valve_open',
     'release_valve_open',
     'peak_friction',
+    'rear_normal_force_n',
+    'pitch_angle_rad',
+    'rear_lift_m',
 )
 TRACE_COUNT = len(TRACE_CHANNELS)
 
@@ -131,6 +148,16 @@ class PlantModel:
             road_psd_m3=road_psd,
         )
 
+    @classmethod
+    def thesis(cls) -> PlantModel:
+        """Thesis comparison: the ideal sensor and a single-wheel default scenario."""
+        model = cls.load(sensor=load_sensor_params(mode='ideal'))
+        simulation = dataclasses.replace(
+            model.simulation,
+            default_scenario=model.simulation.default_scenario.with_changes(model='single_wheel'),
+        )
+        return dataclasses.replace(model, simulation=simulation)
+
     def road_profile(self, scenario: Scenario) -> np.ndarray:
         """Road heights (M,) of ``scenario`` (its class and seed)."""
         return generate_profile(
@@ -157,6 +184,11 @@ class BatchResult:
         return self.kpis[:, K_LOCKED] > 0.5
 
     @property
+    def pitch_over(self) -> np.ndarray:
+        """True where the bike pitched over (two-wheel model), (N,)."""
+        return self.kpis[:, K_PITCH_OVER] > 0.5
+
+    @property
     def stopped(self) -> np.ndarray:
         """True where the stop speed was reached, (N,)."""
         return self.kpis[:, K_STOPPED] > 0.5
@@ -164,7 +196,10 @@ class BatchResult:
     def episode(self, i: int) -> dict[str, float | int | bool | None]:
         """KPIs of episode ``i`` as a JSON-ready dict with units in the keys.
 
-        ``stop_time_s`` is None when the stop speed was not reached.
+        ``stop_time_s`` is None when the stop speed was not reached. ``pitch_over``: the centre of
+        mass passed over the front contact (the episode ended there, ``end_time_s``);
+        ``max_pitch_deg``, ``max_rear_lift_m``: the largest forward pitch and rear contact height;
+        ``rear_lift_time_s``: how long the rear wheel was off the ground (all 0 single-wheel).
         """
         row = self.kpis[i]
         return {
@@ -180,6 +215,10 @@ class BatchResult:
             'cut_short': bool(row[K_CUT_SHORT] > 0.5),
             'end_time_s': float(row[K_END_TIME_S]),
             'end_speed_mps': float(row[K_END_SPEED_MPS]),
+            'pitch_over': bool(row[K_PITCH_OVER] > 0.5),
+            'max_pitch_deg': float(row[K_MAX_PITCH_DEG]),
+            'max_rear_lift_m': float(row[K_MAX_REAR_LIFT_M]),
+            'rear_lift_time_s': float(row[K_REAR_LIFT_TIME_S]),
         }
 
     def trace(self, i: int) -> dict[str, np.ndarray]:
@@ -252,6 +291,7 @@ class BatchRunner:
             [model.simulation.substeps_for(s) * substeps_scale for s in scenarios],
             dtype=np.int64,
         )
+        bike_params = np.stack([model.bike.as_array(two_wheel=s.two_wheel) for s in scenarios])
         sensor_params = np.stack([model.sensor.as_array(seed=s.seed) for s in scenarios])
         rear_sensor_params = np.stack(
             [model.sensor.as_array(seed=rear_sensor_seed(s.seed)) for s in scenarios]
@@ -282,7 +322,7 @@ class BatchRunner:
                 surfaces,
                 roads,
                 model.road_settings.spacing_m,
-                model.bike.as_array(),
+                bike_params[i],
             )
         _run_batch(
             state,
@@ -296,7 +336,7 @@ class BatchRunner:
             surfaces,
             roads,
             model.road_settings.spacing_m,
-            model.bike.as_array(),
+            bike_params,
             sensor_params,
             rear_sensor_params,
             rear_present,
@@ -436,7 +476,12 @@ def _run_episode(
     distance = 0.0
     end_time = 0.0
     stopped = False
+    stop_time = 0.0
     cut = False
+    pitch_over = False
+    max_pitch = 0.0
+    max_lift = 0.0
+    lift_time = 0.0
     for k in range(max_steps[i]):
         time_s = k * period
         rear_measured = np.nan
@@ -506,7 +551,7 @@ def _run_episode(
             surfaces,
             roads,
             spacing,
-            bike_params,
+            bike_params[i],
             period,
             substeps[i],
         )
@@ -516,35 +561,61 @@ def _run_episode(
         peak_fx = max(peak_fx, abs(outputs[i, bd.O_FX]))
         if slip < NEAR_LOCK_SLIP:
             near_lock_time += period
+        max_pitch = max(max_pitch, row[bd.S_PITCH])
+        max_lift = max(max_lift, outputs[i, bd.O_REAR_LIFT])
+        if bd.rear_lifted(row):
+            lift_time += period
         locked_for = locked_for + period if slip < LOCK_SLIP else 0.0
         if locked_for > LOCK_MIN_DURATION_S:
             locked = True
         speed = row[bd.S_SPEED]
-        if speed <= stop_speed:
+        if not stopped and speed <= stop_speed:
             fraction = (previous_speed - stop_speed) / max(previous_speed - speed, 1e-12)
             distance = previous_position + fraction * (row[bd.S_POSITION] - previous_position)
-            end_time = time_s + fraction * period
+            stop_time = time_s + fraction * period
+            end_time = stop_time
             stopped = True
-            break
+            if not bd.rear_lifted(row):
+                break
+        if stopped:
+            # two-wheel: the stop speed was reached with the rear wheel in the air; the rider
+            # still brakes, so the episode goes on until the rear lands or the bike pitches over
+            end_time = (k + 1) * period
+            if bd.pitched_over(row, bike_params[i]):
+                pitch_over = True
+                break
+            if not bd.rear_lifted(row):
+                break
+            continue
         distance = row[bd.S_POSITION]
+        if bd.pitched_over(row, bike_params[i]):
+            pitch_over = True
+            break
         if locked_for >= lock_abort_s or distance >= distance_cap_m:
             mean_decel = max((initial_speed - speed) / end_time, 0.1)
             distance += max(speed * speed - stop_speed * stop_speed, 0.0) / (2.0 * mean_decel)
             cut = True
             break
     kpis[i, K_DISTANCE_M] = distance
-    kpis[i, K_STOP_TIME_S] = end_time if stopped else np.nan
+    kpis[i, K_STOP_TIME_S] = stop_time if stopped else np.nan
     kpis[i, K_STOPPED] = 1.0 if stopped else 0.0
     kpis[i, K_LOCKED] = 1.0 if locked else 0.0
     kpis[i, K_MIN_SLIP] = min_slip
     kpis[i, K_RELEASE_CYCLES] = releases
     kpis[i, K_PEAK_FX_N] = peak_fx
     end_speed = stop_speed if stopped else row[bd.S_SPEED]
-    kpis[i, K_MEAN_DECEL_MPS2] = (initial_speed - end_speed) / end_time if end_time > 0 else 0.0
+    braking_time = stop_time if stopped else end_time
+    kpis[i, K_MEAN_DECEL_MPS2] = (
+        (initial_speed - end_speed) / braking_time if braking_time > 0 else 0.0
+    )
     kpis[i, K_NEAR_LOCK_TIME_S] = near_lock_time
     kpis[i, K_CUT_SHORT] = 1.0 if cut else 0.0
     kpis[i, K_END_TIME_S] = end_time
     kpis[i, K_END_SPEED_MPS] = end_speed
+    kpis[i, K_PITCH_OVER] = 1.0 if pitch_over else 0.0
+    kpis[i, K_MAX_PITCH_DEG] = math.degrees(max_pitch)
+    kpis[i, K_MAX_REAR_LIFT_M] = max_lift
+    kpis[i, K_REAR_LIFT_TIME_S] = lift_time
 
 
 @njit
@@ -580,3 +651,6 @@ def _record(
     trace[14] = 1.0 if hold_open else 0.0
     trace[15] = 1.0 if release_open else 0.0
     trace[16] = output_row[bd.O_PEAK_FRICTION]
+    trace[17] = output_row[bd.O_REAR_FZ]
+    trace[18] = row[bd.S_PITCH]
+    trace[19] = output_row[bd.O_REAR_LIFT]

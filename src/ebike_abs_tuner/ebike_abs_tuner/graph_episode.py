@@ -434,6 +434,7 @@ def episode_launches(
             'lever_rise_time_s': float(scenario.lever_rise_time_s),
             'stop_speed_kmh': float(scenario.stop_speed_kmh),
             'max_duration_s': float(scenario.max_duration_s),
+            'model': scenario.model,
             **({'mu_jumps': format_mu_jumps(scenario.mu_jumps)} if scenario.mu_jumps else {}),
             'mode': 'lockstep',
             'lockstep_timeout_s': float(request.lockstep_timeout_s),

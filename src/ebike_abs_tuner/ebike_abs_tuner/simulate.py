@@ -20,6 +20,7 @@ from ebike_abs_controller.config import ConfigError
 from ebike_abs_controller.controller import load_controller_settings
 from ebike_abs_controller.tyre import SURFACES
 from ebike_abs_plant.road import FLAT, ROAD_CLASSES
+from ebike_abs_plant.scenario import MODELS
 from ebike_abs_tuner.batch_runner import BatchRunner
 
 CONTROLLERS = ('cbm', 'bangbang', 'oracle')
@@ -47,6 +48,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=0.0,
         help='distance covered within this time (thesis table 3.3: 0.85), or to the stop speed',
     )
+    parser.add_argument(
+        '--model',
+        choices=MODELS,
+        default=None,
+        help='plant model (default two_wheel: rear lift-off and pitch-over; single_wheel: the '
+        "thesis's front wheel)",
+    )
     parser.add_argument('--json', action='store_true', help='print the KPIs as one JSON object')
     return parser
 
@@ -61,6 +69,7 @@ def run(args: argparse.Namespace) -> dict[str, object]:
         'initial_speed_kmh': args.initial_speed_kmh,
         'lever_pressure_bar': args.lever_pressure_bar,
         'stop_speed_kmh': args.stop_speed_kmh,
+        'model': args.model,
     }
     scenario = runner.model.simulation.default_scenario.with_changes(
         **{key: value for key, value in changes.items() if value is not None}
@@ -86,6 +95,7 @@ def run(args: argparse.Namespace) -> dict[str, object]:
             'initial_speed_kmh': scenario.initial_speed_kmh,
             'lever_pressure_bar': scenario.lever_pressure_bar,
             'stop_speed_kmh': scenario.stop_speed_kmh,
+            'model': scenario.model,
             'window_s': args.window_s,
             'abs': args.abs,
             'controller': kind,

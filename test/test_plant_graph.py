@@ -106,7 +106,8 @@ def test_no_abs_wet_stop_matches_the_core(ros_context, ros_executor, tmp_path):
         )
         plant = start_node(
             'plant_node', namespace, tmp_path / 'plant.log',
-            'surface:=wet', 'wait_for_subscribers:=2', 'exit_on_finish:=true',
+            'surface:=wet', 'model:=single_wheel', 'wait_for_subscribers:=2',
+            'exit_on_finish:=true',
             'lockstep_timeout_s:=60.0',
         )  # fmt: skip
         processes.append(plant)
@@ -125,6 +126,8 @@ def test_no_abs_wet_stop_matches_the_core(ros_context, ros_executor, tmp_path):
         controller.node.destroy_node()
 
     final = controller.final
+    # the thesis's single-wheel model (the graph equals the batch runner in the two-wheel model
+    # too: test_batch_vs_graph.py)
     reference = brake(load_models(), 'wet', road_class='A', seed=0)
     assert final.step == reference.steps
     assert final.position_m == pytest.approx(reference.final_position_m, rel=5e-3)

@@ -41,7 +41,7 @@ import signal
 import sys
 import threading
 import time
-from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
@@ -266,56 +266,59 @@ def _print_line(line: str) -> None:
     print(line, flush=True)
 
 
+def _result_text(run: MatrixRun, result: EpisodeResult) -> str:
+    """The progress line's account of a finished run."""
+    distance = (
+        f'{result.braking_distance_m:.3f} m to {run.scenario.stop_speed_kmh:g} km/h'
+        if result.kpis['stopped']
+        else f'{result.braking_distance_m:.3f} m, stop speed not reached'
+    )
+    return (
+        f'{distance}, {result.sim_time_s:.3f} s sim in {result.total_wall_time_s:.1f} s wall '
+        f'(RTF {result.real_time_factor:.2f})'
+    )
+
+
 def run_matrix(matrix: Matrix, jobs: int, stop: threading.Event) -> dict[str, EpisodeResult | str]:
-    """Run every episode (``jobs`` at once); returns run name -> result or error text."""
+    """Run every episode (``jobs`` at once); returns run name -> result or error text.
+
+    Each worker reports its run's start and end itself (:class:`RunProgress`), so the end of a
+    run is written before the start of the run that takes its place.
+    """
     ordered = sorted(matrix.runs, key=lambda run: SURFACE_ORDER.index(run.surface))
     outcomes: dict[str, EpisodeResult | str] = {}
-    total = len(ordered)
-    progress = RunProgress(total, jobs, _print_line)
+    progress = RunProgress(len(ordered), jobs, _print_line)
 
-    def run_one(run: MatrixRun) -> EpisodeResult:
+    def run_one(run: MatrixRun) -> None:
         if stop.is_set():
-            raise EpisodeCancelledError(f'{run.name} cancelled before it started')
-        progress.started(run.name, MODE_TITLES[run.mode])
-        return run_graph_episode(
-            run.request(matrix.window_s),
-            should_stop=stop.is_set,
-            on_feedback=lambda sim_time_s, speed_mps: progress.feedback(
-                run.name, sim_time_s, speed_mps
-            ),
-        )
+            return  # cancelled before it started
+        title = MODE_TITLES[run.mode]
+        progress.started(run.name, title)
+        try:
+            result = run_graph_episode(
+                run.request(matrix.window_s),
+                should_stop=stop.is_set,
+                on_feedback=lambda sim_time_s, speed_mps: progress.feedback(
+                    run.name, sim_time_s, speed_mps
+                ),
+            )
+        except EpisodeCancelledError:
+            return
+        except (GraphEpisodeError, ConfigError, OSError, ValueError) as error:
+            outcomes[run.name] = str(error)
+            progress.finished(run.name, title, f'FAILED: {error}')
+            return
+        outcomes[run.name] = result
+        progress.finished(run.name, title, _result_text(run, result))
 
     with ThreadPoolExecutor(max_workers=jobs, thread_name_prefix='episode') as pool:
-        futures: dict[Future, MatrixRun] = {pool.submit(run_one, run): run for run in ordered}
-        pending = set(futures)
+        pending = {pool.submit(run_one, run) for run in ordered}
         try:
             while pending:
                 done, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
                 progress.tick()
                 for future in done:
-                    run = futures[future]
-                    try:
-                        result = future.result()
-                    except EpisodeCancelledError:
-                        continue
-                    except (GraphEpisodeError, ConfigError, OSError, ValueError) as error:
-                        outcomes[run.name] = str(error)
-                        progress.finished(run.name, MODE_TITLES[run.mode], f'FAILED: {error}')
-                        continue
-                    outcomes[run.name] = result
-                    distance = (
-                        f'{result.braking_distance_m:7.3f} m to {run.scenario.stop_speed_kmh:g} '
-                        'km/h'
-                        if result.kpis['stopped']
-                        else f'{result.braking_distance_m:7.3f} m, stop speed not reached'
-                    )
-                    progress.finished(
-                        run.name,
-                        MODE_TITLES[run.mode],
-                        f'{distance}, {result.sim_time_s:6.3f} s simulated in '
-                        f'{result.total_wall_time_s:5.1f} s wall '
-                        f'(real-time factor {result.real_time_factor:.2f})',
-                    )
+                    future.result()  # re-raise what the worker did not expect
         except BaseException:
             stop.set()  # every episode stops its processes; the pool then finishes at once
             for future in pending:

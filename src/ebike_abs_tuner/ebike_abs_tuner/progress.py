@@ -4,9 +4,9 @@
 from the episode's feedback) and when it ends, and writes one line per event (thread-safe: runs
 report from worker threads)::
 
-      start ice-abs     ABS on (CBM)      | running: ice-abs, ice-off | 0:00 elapsed
+      start ice-off      ABS off           | running: ice-abs, ice-off | 0:00 elapsed
       ..... ice-abs 4.10 s sim 21.3 km/h, ice-off 3.87 s sim 20.9 km/h | 0:15 elapsed
-    [ 1/12] ice-off   ABS off           57.794 m ... | 1:02 elapsed, ~4:10 left
+    [ 1/12] ice-off      ABS off           57.794 m to 8 km/h, ... | 1:02 elapsed, ~4:10 left
 
 Done lines start with ``[done/total]``; between events, :meth:`RunProgress.tick` writes a
 heartbeat of the running runs every ``heartbeat_s``. The time left is the work not done, in

@@ -15,11 +15,12 @@ from rosbags.rosbag2 import Writer
 
 from ebike_abs_controller.commands import COMMAND_APPLY, COMMAND_RELEASE
 from ebike_abs_controller.config import config_path
+from ebike_abs_controller.wheel_sample import WHEEL_SAMPLE_DTYPE
 from ebike_abs_plant.scenario import load_simulation_settings
 from ebike_abs_tuner import graph_episode as ge
 from ebike_abs_tuner import replay
 from ebike_abs_tuner.bag_io import BagWriter, make_typestore, read_custom_data, read_run_trace
-from ebike_abs_tuner.wheel_streams import read_ride
+from ebike_abs_tuner.wheel_streams import WheelStream, paired_rear_indices, read_ride
 
 CANONICAL_TOPICS = {f'/{topic}' for topic in ge.RECORDED_TOPICS}
 RADIUS_M = 0.3517
@@ -221,3 +222,20 @@ def test_old_namespaced_episode_bags_are_found(tmp_path):
     assert ride.front.samples['teeth_per_revolution'].tolist() == [48.0] * 5
     assert ride.front.samples['present'].all() and ride.rear.samples['present'].all()
     assert np.allclose(ride.front.stamp_s, np.arange(5) * 0.001)
+
+
+def wheel_stream(steps, stamps_s):
+    samples = np.zeros(len(steps), dtype=WHEEL_SAMPLE_DTYPE)
+    return WheelStream('/x', np.array(stamps_s, float), np.array(steps, np.int64), samples)
+
+
+def test_rear_samples_pair_as_the_node_pairs_them():
+    front = wheel_stream([0, 1, 2, 3, 4], [0.000, 0.001, 0.002, 0.003, 0.100])
+    # rear: step 1 missing, step 2 twice (a retransmit: the later copy), nothing after step 3
+    rear = wheel_stream([0, 2, 2, 3], [0.000, 0.002, 0.002, 0.003])
+    assert paired_rear_indices(front, rear).tolist() == [0, 0, 2, 3, 3]
+    # the node's rear_timeout_s: a rear sample 97 ms old is no rear stream
+    assert paired_rear_indices(front, rear, 0.05).tolist() == [0, 0, 2, 3, -1]
+    # counters that do not match (rear ahead): the newest rear stamped no later
+    ahead = wheel_stream([10, 11, 12], [0.0005, 0.0015, 0.0025])
+    assert paired_rear_indices(front, ahead).tolist() == [-1, 0, 1, 2, 2]

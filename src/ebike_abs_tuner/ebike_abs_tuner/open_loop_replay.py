@@ -15,8 +15,12 @@ node handles each sample:
 * a gap between sample stamps longer than ``sensor_timeout_s`` raises the sensor timeout as the
   node's watchdog would have, and the step after the last answered one is answered with APPLY
   (the node's timeout command);
-* the rear sample given with a front sample is the last rear sample stamped no later than it
-  (lock-step: the rear sample of the same step, published first).
+* the rear sample given with a front sample is the one the node pairs with it
+  (:func:`~ebike_abs_tuner.wheel_streams.paired_rear_indices`: lock-step, the rear sample of the
+  same step), none when it is older than the node's ``rear_timeout_s``.
+
+Not replayed: the node's deadline monitor (it judges the wall-clock timing of the original
+process; the recorded ``abs/status`` counts its misses).
 
 Open loop: the replayed commands do not act on the wheel, which turned as recorded. A replay
 with the settings the ride was recorded with therefore reproduces the recorded commands (the
@@ -132,7 +136,10 @@ def _release_count(commands: np.ndarray) -> int:
 
 
 def replay_ride(
-    ride: RecordedRide, params: ControllerParams, fault_settings: FaultSettings
+    ride: RecordedRide,
+    params: ControllerParams,
+    fault_settings: FaultSettings,
+    rear_timeout_s: float = math.inf,
 ) -> ReplayTrace:
     """Replay ``ride`` through the controller with ``params`` (module docstring).
 
@@ -144,6 +151,8 @@ def replay_ride(
         Controller settings (kind ``cbm``: the node's controller).
     fault_settings : FaultSettings
         The node's ``sensor_timeout_s`` and ``fault_recovery_samples``.
+    rear_timeout_s : float
+        The node's ``rear_timeout_s``: a rear sample older than this is not used.
 
     Returns
     -------
@@ -154,7 +163,7 @@ def replay_ride(
     controller = Controller(params)
     monitor = FaultMonitor(fault_settings)
     rear_index = (
-        paired_rear_indices(front.stamp_s, ride.rear.stamp_s)
+        paired_rear_indices(front, ride.rear, rear_timeout_s)
         if ride.rear is not None
         else np.full(len(front), -1)
     )

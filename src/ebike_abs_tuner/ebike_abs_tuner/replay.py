@@ -30,6 +30,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import sys
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -84,6 +85,16 @@ class ReplaySettings:
         """The resolved controller settings; ConfigError names the bad value."""
         source = ' + '.join(self.sources)
         return settings_from_parameters(self.parameters, source).controller_params(REPLAYED_KIND)
+
+    @property
+    def rear_timeout_s(self) -> float:
+        """The node's ``rear_timeout_s`` (infinite when the controller has no such parameter)."""
+        value = self.parameters.get('rear_timeout_s')
+        if value is None:
+            return math.inf
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0.0:
+            raise ConfigError(f'rear_timeout_s: expected a number > 0, got {value!r}')
+        return float(value)
 
     def fault_settings(self) -> FaultSettings:
         """The node's fail-safe settings."""
@@ -207,7 +218,14 @@ def replay(args: argparse.Namespace) -> dict[str, object]:
             runs[1] = dataclasses.replace(runs[1], label=f'{runs[1].label}-2')
     traces = []
     for settings in runs:
-        traces.append(replay_ride(ride, settings.controller_params(), settings.fault_settings()))
+        traces.append(
+            replay_ride(
+                ride,
+                settings.controller_params(),
+                settings.fault_settings(),
+                settings.rear_timeout_s,
+            )
+        )
     summary: dict[str, object] = {
         'bag': str(ride.bag_path),
         'front_topic': ride.front.topic,

@@ -17,6 +17,7 @@ called. Other names are chosen explicitly (``front_topic``, ``rear_topic``). Eve
 
 from __future__ import annotations
 
+import math
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -259,11 +260,25 @@ def _command_stream(topic: str, messages: list[tuple[int, object]]) -> CommandSt
     )
 
 
-def paired_rear_indices(front_stamp_s: np.ndarray, rear_stamp_s: np.ndarray) -> np.ndarray:
-    """Index of the last rear sample stamped no later than each front sample (-1: none yet)."""
-    order = np.argsort(rear_stamp_s, kind='stable')
-    position = np.searchsorted(rear_stamp_s[order], front_stamp_s, side='right') - 1
-    return np.where(position >= 0, order[np.maximum(position, 0)], -1)
+def paired_rear_indices(
+    front: WheelStream, rear: WheelStream, timeout_s: float = math.inf
+) -> np.ndarray:
+    """Index of the rear sample the ``cbm`` node pairs with each front sample (-1: none).
+
+    As the node does: the rear sample with the largest step at most the front's (in lock-step
+    the rear sample of the same step, published first), else the newest one stamped no later
+    than the front sample; none when that sample is more than ``timeout_s`` older than the
+    front one (the node's ``rear_timeout_s``: the rear stream is absent then).
+    """
+    by_step = np.lexsort((np.arange(len(rear)), rear.step))  # step order, bag order within
+    position = np.searchsorted(rear.step[by_step], front.step, side='right') - 1
+    chosen = np.where(position >= 0, by_step[np.maximum(position, 0)], -1)
+    by_stamp = np.argsort(rear.stamp_s, kind='stable')
+    newest = np.searchsorted(rear.stamp_s[by_stamp], front.stamp_s, side='right') - 1
+    newest = np.where(newest >= 0, by_stamp[np.maximum(newest, 0)], -1)
+    chosen = np.where(chosen >= 0, chosen, newest)
+    stale = front.stamp_s - rear.stamp_s[np.maximum(chosen, 0)] > timeout_s + 1e-9
+    return np.where((chosen >= 0) & ~stale, chosen, -1)
 
 
 def _valid_speed(stamp_s: np.ndarray, samples: np.ndarray, what: str, bag: Path) -> np.ndarray:

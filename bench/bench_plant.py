@@ -6,7 +6,11 @@
   control period, relative to 8x the configured count (``config/simulation.yaml``);
 * the real-time factor of the three-node graph (plant, wheel_speed_sensor, valve_actuator as
   separate processes, an APPLY controller in this process) in lock-step, with the
-  EventsExecutor and with the SingleThreadedExecutor.
+  EventsExecutor and with the SingleThreadedExecutor;
+* the rclpy floor: the round trip of a message to another process and back, two of which a
+  lock-step period needs when its four nodes are separate processes;
+* one lock-step episode with ``cbm`` as its own process, the simulation nodes either as three
+  processes or as one ``simulated_bike`` process.
 
 Run: ``make bench`` or ``python bench/bench_plant.py`` in a sourced workspace.
 """
@@ -15,6 +19,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -39,6 +44,7 @@ from ebike_abs_plant import bike_dynamics as bd
 from ebike_abs_plant.road import generate_profile, load_road_config
 from ebike_abs_plant.road_surface import segment_table
 from ebike_abs_plant.scenario import KMH_PER_MPS, lever_pressure_at, load_simulation_settings
+from ebike_abs_tuner.graph_episode import resolve_executable
 
 os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
 
@@ -209,6 +215,144 @@ def bench_graph() -> None:
             )
 
 
+# The floor of any lock-step period: rclpy round trips between two processes. A period of the
+# graph is plant -> sensor -> controller -> actuator -> plant: four hops, two round trips.
+PONG = """
+import rclpy
+from ebike_abs_controller.node_params import make_executor, spin
+from ebike_abs_msgs.msg import ValveCommand
+
+rclpy.init()
+node = rclpy.create_node('pong')
+publisher = node.create_publisher(ValveCommand, 'pong', 10)
+node.create_subscription(ValveCommand, 'ping', publisher.publish, 10)
+try:
+    spin(node, make_executor())
+except KeyboardInterrupt:
+    pass
+"""
+PING_PONGS = 2000
+
+
+def ping_pong_round_trip_s(namespace: str) -> np.ndarray:
+    """Round-trip times [s] of PING_PONGS messages to a pong process and back (reliable)."""
+    env = {**os.environ, EXECUTOR_ENV: 'events'}
+    pong = subprocess.Popen(
+        [sys.executable, '-c', PONG, '--ros-args', '-r', f'__ns:={namespace}'], env=env
+    )
+    context = Context()
+    rclpy.init(context=context)
+    os.environ[EXECUTOR_ENV] = 'events'
+    executor = make_executor(context)
+    node = Node('ping', namespace=namespace, context=context)
+    executor.add_node(node)
+    answers: list[int] = []
+    publisher = node.create_publisher(ValveCommand, 'ping', 10)
+    node.create_subscription(ValveCommand, 'pong', lambda m: answers.append(m.step), 10)
+    round_trips = np.zeros(PING_PONGS)
+    try:
+        deadline = time.monotonic() + 60.0
+        while (
+            publisher.get_subscription_count() < 1 or node.count_publishers(f'{namespace}/pong') < 1
+        ):
+            executor.spin_once(timeout_sec=0.05)
+            if time.monotonic() > deadline:
+                raise RuntimeError('the pong process did not come up')
+        time.sleep(0.5)
+        for k in range(PING_PONGS + 100):
+            sent = time.perf_counter()
+            publisher.publish(ValveCommand(step=k))
+            while not answers or answers[-1] != k:
+                executor.spin_once(timeout_sec=1.0)
+            if k >= 100:
+                round_trips[k - 100] = time.perf_counter() - sent
+        return round_trips
+    finally:
+        executor.remove_node(node)
+        node.destroy_node()
+        context.try_shutdown()
+        pong.send_signal(signal.SIGINT)
+        pong.wait(timeout=10.0)
+
+
+def bench_rclpy_floor() -> None:
+    print('rclpy floor: ValveCommand ping-pong between two processes (EventsExecutor, reliable):')
+    round_trips_us = ping_pong_round_trip_s(f'/pingpong{os.getpid()}') * 1e6
+    p50, p99 = np.percentile(round_trips_us, [50, 99])
+    print(
+        f'  round trip p50 {p50:.0f} us, p99 {p99:.0f} us over {PING_PONGS}; a lock-step '
+        f'period (2 round trips) cannot beat {2 * p50 / 1e3:.2f} ms: real-time factor <= '
+        f'{1e3 * PERIOD_S / (2 * p50 / 1e3):.2f} with the nodes as separate processes'
+    )
+
+
+REAL_TIME_FACTOR = re.compile(r'real-time factor ([0-9.]+)')
+
+
+def cbm_episode_rtf(surface: str, combined: bool, run: int) -> tuple[float, str]:
+    """Real-time factor of one lock-step episode with ``cbm`` as its own process, as the
+    plant logs it; ``combined``: plant, sensor and actuator in one ``simulated_bike`` process."""
+    namespace = f'/layout{os.getpid()}_{run}'
+    remaps = ['-r', f'__ns:={namespace}', '-r', f'/clock:={namespace}/clock']
+    scenario = [f'surface:={surface}', 'max_duration_s:=3.0', 'exit_on_finish:=true']
+    plant_params = [*scenario, 'wait_for_subscribers:=1', 'lockstep_timeout_s:=60.0']
+    if combined:
+        launches = [('simulated_bike', plant_params)]
+    else:
+        launches = [
+            ('wheel_speed_sensor_node', ['use_sim_time:=true']),
+            ('valve_actuator_node', ['use_sim_time:=true']),
+            ('plant_node', plant_params),
+        ]
+    logs = tempfile.TemporaryDirectory()
+    processes = []
+    try:
+        cbm = [str(resolve_executable('ebike_abs_controller', 'cbm')), '--ros-args', *remaps,
+               '-p', 'use_sim_time:=true', '-p', f'surface:={surface}']  # fmt: skip
+        with (Path(logs.name) / 'cbm.log').open('w') as log:
+            processes.append(subprocess.Popen(cbm, stdout=log, stderr=log))
+        for module, params in launches:
+            command = [sys.executable, '-m', f'ebike_abs_plant.{module}', '--ros-args', *remaps]
+            for param in params:
+                command += ['-p', param]
+            with (Path(logs.name) / f'{module}.log').open('w') as log:
+                processes.append(subprocess.Popen(command, stdout=log, stderr=log))
+        plant = processes[-1]
+        plant.wait(timeout=300.0)
+        text = (Path(logs.name) / f'{launches[-1][0]}.log').read_text()
+        found = REAL_TIME_FACTOR.search(text)
+        if plant.returncode != 0 or found is None:
+            raise RuntimeError(f'{surface} episode failed (exit {plant.returncode}):\n{text}')
+        distance = re.search(r'braking distance ([0-9.]+) m', text).group(1)
+        return float(found.group(1)), distance
+    finally:
+        for process in processes:
+            if process.poll() is None:
+                process.send_signal(signal.SIGINT)
+        for process in processes:
+            try:
+                process.wait(timeout=10.0)
+            except subprocess.TimeoutExpired:
+                process.kill()
+        logs.cleanup()
+
+
+def bench_layouts() -> None:
+    print(
+        'lock-step episode with cbm as its own process (3 s simulated at most), real-time factor '
+        'as the plant logs it:'
+    )
+    run = 0
+    for surface in ('wet', 'ice'):
+        cells = []
+        for combined in (False, True):
+            rtf, distance = cbm_episode_rtf(surface, combined, run)
+            run += 1
+            layout = 'simulated_bike + cbm (2 processes)' if combined else '4 processes'
+            cells.append(f'{layout}: {rtf:.2f} ({distance} m)')
+        print(f'  {surface:4s} ' + '   '.join(cells))
+
+
 def main() -> None:
     print(
         f'control period {PERIOD_S} s, stop {SIMULATION.default_scenario.initial_speed_kmh} -> '
@@ -218,6 +362,8 @@ def main() -> None:
     bench_episodes_per_second()
     bench_convergence()
     bench_graph()
+    bench_rclpy_floor()
+    bench_layouts()
 
 
 if __name__ == '__main__':

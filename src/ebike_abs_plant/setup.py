@@ -51,6 +51,7 @@ setup(
             'plant = ebike_abs_plant.plant_node:main',
             'wheel_speed_sensor = ebike_abs_plant.wheel_speed_sensor_node:main',
             'valve_actuator = ebike_abs_plant.valve_actuator_node:main',
+            'simulated_bike = ebike_abs_plant.simulated_bike:main',
         ],
     },
 )

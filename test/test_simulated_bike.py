@@ -28,7 +28,7 @@ def test_one_process_wet_stop_matches_the_core(ros_context, ros_executor, tmp_pa
     ros_executor.add_node(controller.node)
     bike = start_node(
         'simulated_bike', namespace, tmp_path / 'bike.log',
-        'surface:=wet', 'wait_for_subscribers:=1', 'exit_on_finish:=true',
+        'surface:=wet', 'model:=single_wheel', 'wait_for_subscribers:=1', 'exit_on_finish:=true',
         'lockstep_timeout_s:=60.0',
     )  # fmt: skip
     names: set[str] = set()
@@ -48,6 +48,7 @@ def test_one_process_wet_stop_matches_the_core(ros_context, ros_executor, tmp_pa
         controller.node.destroy_node()
     assert {'plant', 'wheel_speed_sensor', 'valve_actuator'} <= names
     final = controller.final
+    # the thesis's single-wheel model, as in test_plant_graph.py
     reference = brake(load_models(), 'wet', road_class='A', seed=0)
     assert final.step == reference.steps
     assert final.position_m == pytest.approx(reference.final_position_m, rel=5e-3)

@@ -297,6 +297,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f'settings: {" + ".join(summary["settings_sources"])}')
     if 'compare' in summary:
         print(f'compare:  {" + ".join(summary["compare"]["settings_sources"])}')
+    recorded = summary['recorded_controller']
+    if recorded not in (None, REPLAYED_KIND, 'none'):
+        print(f'note: recorded with the {recorded} controller; the replay runs the cbm controller')
     print(summary_table(summary))
     print(f'\nwrote replay.json and replay.png to {summary["output"]}')
     return 0

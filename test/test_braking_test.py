@@ -6,9 +6,11 @@ from pathlib import Path
 
 import pytest
 from ament_index_python.packages import get_package_prefix
+from rosbags.highlevel import AnyReader
 
 from ebike_abs_tuner import braking_test
 from ebike_abs_tuner.bag_io import read_run_trace
+from ebike_abs_tuner.graph_episode import RECORDED_TOPICS
 
 RUN_TIMEOUT_S = 300.0
 PNG_MAGIC = b'\x89PNG\r\n\x1a\n'
@@ -48,6 +50,8 @@ def test_every_run_is_a_readable_bag(wet_run):
     for name in ('wet-abs', 'wet-off', 'wet-oracle'):
         trace = read_run_trace(output / name / 'bag')
         assert trace.step[0] == 0 and trace.speed_mps[-1] <= 8.0 / 3.6
+        with AnyReader([output / name / 'bag']) as reader:  # canonical names, any controller
+            assert {c.topic for c in reader.connections} == {f'/{t}' for t in RECORDED_TOPICS}
         assert (output / name / 'logs' / 'plant.log').is_file()
 
 

@@ -71,6 +71,7 @@ def test_replay_with_the_recorded_settings_reproduces_the_commands(episode, tmp_
     assert summary['releases'] > 0, 'the wet demo run releases: nothing compared otherwise'
     assert 0.0 < summary['first_release_s'] < summary['duration_s']
     assert summary['settings_sources'][1].startswith('recorded (cbm')
+    assert summary['defaulted_parameters'] == [] == summary['ignored_recorded_parameters']
     assert (tmp_path / 'replay.png').stat().st_size > 0
     assert json.loads((tmp_path / 'replay.json').read_text())['samples'] == summary['samples']
 

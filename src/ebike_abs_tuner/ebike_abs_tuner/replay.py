@@ -74,12 +74,16 @@ class ReplaySettings:
         The layers applied (module docstring).
     ignored : list of str
         Recorded parameters the installed controller does not have (left out).
+    defaulted : list of str
+        Parameters of the installed controller the recording lacks (an older bag): their
+        installed defaults are used.
     """
 
     label: str
     parameters: dict[str, Any]
     sources: list[str]
     ignored: list[str]
+    defaulted: list[str]
 
     def controller_params(self) -> ControllerParams:
         """The resolved controller settings; ConfigError names the bad value."""
@@ -129,6 +133,7 @@ def resolve_settings(
     parameters = dict(defaults)
     sources = ['installed cbm.params.yaml']
     ignored: list[str] = []
+    defaulted: list[str] = []
     recorded = custom_data.get(METADATA_CONTROLLER_PARAMETERS)
     if recorded is not None:
         try:
@@ -138,6 +143,7 @@ def resolve_settings(
                 f'bag metadata {METADATA_CONTROLLER_PARAMETERS} is not JSON'
             ) from None
         ignored = sorted(set(values) - set(defaults))
+        defaulted = sorted(set(defaults) - set(values))
         parameters.update({k: v for k, v in values.items() if k in defaults})
         sources.append(f'recorded ({custom_data.get(METADATA_CONTROLLER, "?")} controller)')
     label = 'recorded' if recorded is not None else 'defaults'
@@ -162,7 +168,7 @@ def resolve_settings(
             raise ConfigError(f'-p {name}: not a cbm parameter; known: {sorted(defaults)}')
         parameters[name] = value
         sources.append(f'-p {text}')
-    return ReplaySettings(label, parameters, sources, ignored)
+    return ReplaySettings(label, parameters, sources, ignored, defaulted)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -198,6 +204,7 @@ def _summary(ride: RecordedRide, settings: ReplaySettings, trace: ReplayTrace) -
         'label': settings.label,
         'settings_sources': settings.sources,
         'ignored_recorded_parameters': settings.ignored,
+        'defaulted_parameters': settings.defaulted,
         'parameters': settings.parameters,
     }
 
@@ -295,6 +302,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     print(f'replay of {summary["bag"]} ({topics})')
     print(f'settings: {" + ".join(summary["settings_sources"])}')
+    if summary['defaulted_parameters']:
+        print(f'not in the recording, installed defaults used: {summary["defaulted_parameters"]}')
+    if summary['ignored_recorded_parameters']:
+        print(f'recorded, unknown to this controller: {summary["ignored_recorded_parameters"]}')
     if 'compare' in summary:
         print(f'compare:  {" + ".join(summary["compare"]["settings_sources"])}')
     recorded = summary['recorded_controller']

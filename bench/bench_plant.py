@@ -37,7 +37,7 @@ from ebike_abs_controller.bike_parameters import load_bike_params
 from ebike_abs_controller.commands import (
     COMMAND_APPLY,
 )
-from ebike_abs_controller.node_params import EXECUTOR_ENV, make_executor, stamp_seconds
+from ebike_abs_controller.node_params import EXECUTOR_ENV, make_executor, stamp_seconds, stream_qos
 from ebike_abs_controller.tyre import SURFACES, load_tyre_table
 from ebike_abs_msgs.msg import PlantState, ValveCommand, WheelSpeed
 from ebike_abs_plant import bike_dynamics as bd
@@ -286,6 +286,48 @@ def bench_rclpy_floor() -> None:
     )
 
 
+PUBLISHES = 2000
+
+
+def publish_cost_us(message_type: type, reliable_stream: bool, subscribers: int) -> float:
+    """Mean wall time [us] of one ``publish()`` of a ``message_type`` with ``subscribers``
+    best-effort subscriptions in this process (taken by no executor)."""
+    context = Context()
+    rclpy.init(context=context)
+    node = Node('publish_cost', namespace=f'/publish{os.getpid()}', context=context)
+    try:
+        publisher = node.create_publisher(
+            message_type, 'state', stream_qos(True) if reliable_stream else 10
+        )
+        for _ in range(subscribers):
+            node.create_subscription(
+                message_type, 'state', lambda _m: None, qos_profile_sensor_data
+            )
+        message = message_type()
+        time.sleep(0.5)  # matched
+        for _ in range(100):
+            publisher.publish(message)
+        started = time.perf_counter()
+        for step in range(PUBLISHES):
+            message.step = step
+            publisher.publish(message)
+        return (time.perf_counter() - started) / PUBLISHES * 1e6
+    finally:
+        node.destroy_node()
+        context.try_shutdown()
+
+
+def bench_publish_cost() -> None:
+    print('rclpy publish(), mean per call (this process; subscribers in this process):')
+    for message_type in (PlantState, ValveCommand):
+        cells = []
+        for reliable_stream, label in ((False, 'depth 10'), (True, 'depth 5000')):
+            for subscribers in (0, 1):
+                cost_us = publish_cost_us(message_type, reliable_stream, subscribers)
+                cells.append(f'{label}, {subscribers} sub: {cost_us:.0f} us')
+        print(f'  {message_type.__name__:12s} reliable ' + '; '.join(cells))
+
+
 REAL_TIME_FACTOR = re.compile(r'real-time factor ([0-9.]+)')
 
 
@@ -363,6 +405,7 @@ def main() -> None:
     bench_convergence()
     bench_graph()
     bench_rclpy_floor()
+    bench_publish_cost()
     bench_layouts()
 
 

@@ -1,6 +1,7 @@
 """braking_test, the main job: a reduced matrix (wet only) on the node graph, then its outputs."""
 
 import json
+import re
 import subprocess
 from pathlib import Path
 
@@ -108,3 +109,46 @@ def test_existing_run_name_is_refused(tmp_path, capsys):
     assert code == 2
     error = capsys.readouterr().err
     assert error.count('\n') == 1 and 'exists already' in error
+
+
+def test_matrix_has_the_mu_jump_and_lift_off_scenarios(tmp_path):
+    matrix = braking_test.load_matrix(braking_test.build_parser().parse_args([]), tmp_path)
+    runs = {run.name: run for run in matrix.runs}
+    for case in ('mujump-wet2ice-2m', 'mujump-ice2wet-2m', 'liftoff-dry45-100bar'):
+        assert {f'{case}-abs', f'{case}-off'} <= set(runs) and f'{case}-oracle' not in runs
+    down, up = runs['mujump-wet2ice-2m-abs'], runs['mujump-ice2wet-2m-off']
+    assert down.scenario.surface == 'wet' and down.scenario.mu_jumps == ((2.0, 'ice'),)
+    assert down.gains is not None and up.gains is None and up.scenario.surfaces == ('ice', 'wet')
+    fast = runs['liftoff-wet45-100bar-abs'].scenario
+    assert (fast.initial_speed_kmh, fast.lever_pressure_bar) == (45.0, 100.0)
+    assert all(run.scenario.model == 'two_wheel' for run in matrix.runs)
+    assert runs['dry-abs'].label == 'dry_abs_on' and runs['dry-oracle'].case == ''
+    # a --surfaces selection runs those surfaces only
+    only_wet = braking_test.load_matrix(
+        braking_test.build_parser().parse_args(['--surfaces', 'wet']), tmp_path
+    )
+    assert {run.name for run in only_wet.runs} == {'wet-abs', 'wet-off', 'wet-oracle'}
+
+
+@pytest.mark.parametrize(
+    ('entry', 'message'),
+    [
+        ('{name: dry-fast, surface: dry}', 'without a surface'),
+        ('{name: fast, surface: dry, colour: red}', "unknown key(s) ['colour']"),
+        ('{name: jumpy, surface: wet, mu_jumps: [[2.0, mud]]}', "unknown surface 'mud'"),
+        ('{surface: wet}', 'with a name'),
+    ],
+)
+def test_bad_extra_scenario_is_refused(tmp_path, monkeypatch, entry, message):
+    source = Path(__file__).resolve().parents[1] / 'config'  # every package's config files
+    config = tmp_path / 'config'
+    config.mkdir()
+    for path in source.glob('*.yaml'):
+        (config / path.name).write_text(path.read_text())
+    text = (config / 'scenarios.yaml').read_text()
+    start = text.index('  extra:')
+    end = text.index('\n\n', start)
+    (config / 'scenarios.yaml').write_text(text[:start] + f'  extra:\n    - {entry}' + text[end:])
+    monkeypatch.setenv('EBIKE_ABS_CONFIG_DIR', str(config))
+    with pytest.raises(braking_test.ConfigError, match=re.escape(message)):
+        braking_test.load_matrix(braking_test.build_parser().parse_args([]), tmp_path / 'out')

@@ -65,7 +65,12 @@ from ebike_abs_tuner.graph_episode import (
 )
 from ebike_abs_tuner.plots import plot_comparison, plot_run
 from ebike_abs_tuner.progress import RunProgress
-from ebike_abs_tuner.report import kpi_table, markdown_table, thesis_comparison_table
+from ebike_abs_tuner.report import (
+    kpi_table,
+    markdown_table,
+    parse_run_label,
+    thesis_comparison_table,
+)
 
 PROG = 'braking_test'
 PACKAGE = 'ebike_abs_tuner'
@@ -164,16 +169,22 @@ class MatrixRun:
     scenario: Scenario
     gains: SurfaceGains | None  # ABS on only
     directory: Path
+    case: str = ''  # an extra scenario's name (scenarios.yaml braking_test.extra); '': surface
+
+    @property
+    def group(self) -> str:
+        """What the run is compared within: its surface, or its extra scenario's name."""
+        return self.case or self.surface
 
     @property
     def name(self) -> str:
         """Directory name, e.g. ``wet-abs``."""
-        return f'{self.surface}-{self.mode}'
+        return f'{self.group}-{self.mode}'
 
     @property
     def label(self) -> str:
         """Label of the analysis, e.g. ``wet_abs_on``."""
-        return f'{self.surface}_{MODE_LABELS[self.mode]}'
+        return f'{self.group}_{MODE_LABELS[self.mode]}'
 
     @property
     def controller(self) -> str:
@@ -244,6 +255,8 @@ def load_matrix(args: argparse.Namespace, output: Path) -> Matrix:
         defaults = defaults.with_changes(max_duration_s=args.max_duration_s)
     table = load_gain_table()
     gains = {surface: gains_for_surface(surface, table) for surface in surfaces if 'abs' in modes}
+    model = settings.get('model', defaults.model)
+    defaults = defaults.with_changes(model=model)
     runs = tuple(
         MatrixRun(
             surface=surface,
@@ -255,6 +268,8 @@ def load_matrix(args: argparse.Namespace, output: Path) -> Matrix:
         for surface in surfaces
         for mode in modes
     )
+    if not args.surfaces:  # a --surfaces selection runs those surfaces only
+        runs += _extra_runs(settings.get('extra', []), path, defaults, modes, table, output)
     thesis_m = {
         str(surface): {str(k): float(v) for k, v in values.items()}
         for surface, values in thesis.items()
@@ -370,10 +385,10 @@ def analyse(
             traces[run.name],
             stop_speed_mps=stop_speed_mps,
             window_s=matrix.window_s,
-            oracle_adhesion_utilisation=oracle_adhesion.get(run.surface),
+            oracle_adhesion_utilisation=oracle_adhesion.get(run.group),
         )
         if run.mode == 'oracle':
-            oracle_adhesion[run.surface] = kpis[run.name]['adhesion_utilisation']
+            oracle_adhesion[run.group] = kpis[run.name]['adhesion_utilisation']
     plots: dict[str, str] = {}
     for run in ok_runs:
         gains = run.gains
@@ -384,8 +399,8 @@ def analyse(
             k1_mps2=gains.k1_mps2 if gains else None,
             k3_mps2=gains.k3_mps2 if gains else None,
         ).name
-    for surface in dict.fromkeys(run.surface for run in ok_runs):
-        surface_traces = [traces[run.name] for run in ok_runs if run.surface == surface]
+    for surface in dict.fromkeys(run.group for run in ok_runs):
+        surface_traces = [traces[run.name] for run in ok_runs if run.group == surface]
         plots[f'{surface}: comparison'] = plot_comparison(
             surface_traces, output / f'{surface}_comparison.png', wheel_radius_m=wheel_radius_m
         ).name
@@ -416,6 +431,56 @@ def analyse(
     return summary, tables
 
 
+EXTRA_KEYS = frozenset(
+    {'surface', 'initial_speed_kmh', 'lever_pressure_bar', 'mu_jumps', 'model', 'road_class'}
+)
+
+
+def _extra_runs(
+    extra: object,
+    path: Path,
+    defaults: Scenario,
+    modes: list[str],
+    table: dict[str, SurfaceGains],
+    output: Path,
+) -> tuple[MatrixRun, ...]:
+    """The extra scenarios of ``braking_test.extra`` (μ-jumps, lift-off), ABS on and off.
+
+    Each entry has a ``name`` (no bare surface word: the thesis table reads surfaces from run
+    labels) and scenario changes (:data:`EXTRA_KEYS`); the oracle reference is not run for them.
+    """
+    if not isinstance(extra, list):
+        raise ConfigError(f'{path}: braking_test.extra must be a list of scenarios')
+    runs = []
+    for index, entry in enumerate(extra):
+        where = f'{path}: braking_test.extra[{index}]'
+        if not isinstance(entry, dict) or not isinstance(entry.get('name'), str):
+            raise ConfigError(f'{where}: expected a mapping with a name')
+        changes = {key: value for key, value in entry.items() if key != 'name'}
+        unknown = sorted(set(changes) - EXTRA_KEYS)
+        if unknown:
+            raise ConfigError(f'{where}: unknown key(s) {unknown}; expected {sorted(EXTRA_KEYS)}')
+        case = entry['name']
+        if not NAME_PATTERN.fullmatch(case) or parse_run_label(case)[0] is not None:
+            raise ConfigError(f'{where}: name {case!r} must be a directory name without a surface')
+        try:
+            scenario = defaults.with_changes(**changes)
+        except (ConfigError, TypeError, ValueError) as error:
+            raise ConfigError(f'{where}: {error}') from None
+        for mode in (mode for mode in modes if mode != 'oracle'):
+            runs.append(
+                MatrixRun(
+                    surface=scenario.surface,
+                    mode=mode,
+                    scenario=scenario,
+                    gains=gains_for_surface(scenario.surface, table) if mode == 'abs' else None,
+                    directory=output / f'{case}-{mode}',
+                    case=case,
+                )
+            )
+    return tuple(runs)
+
+
 def _scenario_dict(scenario: Scenario) -> dict[str, object]:
     return {
         'road_class': scenario.road_class,
@@ -425,6 +490,9 @@ def _scenario_dict(scenario: Scenario) -> dict[str, object]:
         'lever_rise_time_s': scenario.lever_rise_time_s,
         'stop_speed_kmh': scenario.stop_speed_kmh,
         'max_duration_s': scenario.max_duration_s,
+        'model': scenario.model,
+        'mu_jumps': [list(jump) for jump in scenario.mu_jumps],
+        'surface': scenario.surface,
     }
 
 
@@ -437,6 +505,7 @@ def _run_summary(
     entry: dict[str, object] = {
         'label': run.label,
         'surface': run.surface,
+        **({'case': run.case, 'scenario': _scenario_dict(run.scenario)} if run.case else {}),
         'mode': run.mode,
         'controller': run.controller,
         'bag': str((run.directory / 'bag').relative_to(output)),
@@ -474,7 +543,7 @@ def _tables(
         rows = []
         for run in oracles:
             oracle = kpis[run.name]
-            abs_run = next((r for r in runs if r.surface == run.surface and r.mode == 'abs'), None)
+            abs_run = next((r for r in runs if r.group == run.group and r.mode == 'abs'), None)
             ratio = '-'
             if abs_run is not None:
                 on, best = kpis[abs_run.name]['braking_distance_m'], oracle['braking_distance_m']
@@ -553,8 +622,8 @@ def _write_report(
             ),
             '',
         ]
-    for surface in dict.fromkeys(run.surface for run in runs):
-        labels = {run.label: by_label[run.label] for run in runs if run.surface == surface}
+    for surface in dict.fromkeys(run.group for run in runs):
+        labels = {run.label: by_label[run.label] for run in runs if run.group == surface}
         lines += [f'## {surface}', '', kpi_table(labels), '']
     if errors:
         lines += ['## Failed runs', '', *(f'- `{name}`: {error}' for name, error in errors.items())]

@@ -230,6 +230,18 @@ class BatchResult:
         return {name: rows[:, c] for c, name in enumerate(TRACE_CHANNELS)}
 
 
+@dataclass(frozen=True)
+class PlantInputs:
+    """Per-episode plant set-up of N scenarios (:meth:`BatchRunner.plant_inputs`)."""
+
+    surfaces: np.ndarray  # (N, S) surface segments (road_surface.SURFACE_SEGMENT_DTYPE)
+    roads: np.ndarray  # (N, M) road heights
+    state: np.ndarray  # (N, STATE_COUNT) initial state
+    outputs: np.ndarray  # (N, OUTPUT_COUNT) derived outputs of the initial state
+    substeps: np.ndarray  # (N,) integration steps per control period
+    bike_params: np.ndarray  # (N, BIKE_PARAM_COUNT) plant parameters (each episode's model)
+
+
 class BatchRunner:
     """Runs many episodes at once (see the module docstring)."""
 
@@ -244,6 +256,34 @@ class BatchRunner:
         if key not in self._profiles:
             self._profiles[key] = self.model.road_profile(scenario)
         return self._profiles[key]
+
+    def plant_inputs(self, scenarios: Sequence[Scenario], substeps_scale: int = 1) -> PlantInputs:
+        """Initial plant state and per-episode plant inputs of ``scenarios`` (N,).
+
+        The same set-up for every runner of the plant (episodes here, the supply bound).
+        """
+        model = self.model
+        vehicle = model.bike.vehicle
+        surfaces = segment_table([(s.surface, s.mu_jumps) for s in scenarios], model.tyres)
+        roads = np.stack([self._profile(s) for s in scenarios])
+        speeds = np.array([s.initial_speed_mps for s in scenarios])
+        state = bd.initial_state(
+            speeds,
+            vehicle.wheel_radius_m,
+            road_height_m=roads[:, 0],
+            rear_wheel_radius_m=vehicle.rear_wheel_radius_m,
+        )
+        outputs = np.zeros((len(scenarios), bd.OUTPUT_COUNT))
+        bike_params = np.stack([model.bike.as_array(two_wheel=s.two_wheel) for s in scenarios])
+        for i in range(len(scenarios)):
+            bd.update_outputs(
+                i, state, outputs, surfaces, roads, model.road_settings.spacing_m, bike_params[i]
+            )
+        substeps = np.array(
+            [model.simulation.substeps_for(s) * substeps_scale for s in scenarios],
+            dtype=np.int64,
+        )
+        return PlantInputs(surfaces, roads, state, outputs, substeps, bike_params)
 
     def run(
         self,
@@ -276,22 +316,9 @@ class BatchRunner:
             raise ValueError(f'window_s must be a finite number >= 0, got {window_s!r}')
         if substeps_scale < 1:
             raise ValueError(f'substeps_scale must be >= 1, got {substeps_scale!r}')
-        radius = model.bike.vehicle.wheel_radius_m
-        surfaces = segment_table([(s.surface, s.mu_jumps) for s in scenarios], model.tyres)
-        roads = np.stack([self._profile(s) for s in scenarios])
-        speeds = np.array([s.initial_speed_mps for s in scenarios])
-        state = bd.initial_state(
-            speeds,
-            radius,
-            road_height_m=roads[:, 0],
-            rear_wheel_radius_m=model.bike.vehicle.rear_wheel_radius_m,
-        )
-        outputs = np.zeros((count, bd.OUTPUT_COUNT))
-        substeps = np.array(
-            [model.simulation.substeps_for(s) * substeps_scale for s in scenarios],
-            dtype=np.int64,
-        )
-        bike_params = np.stack([model.bike.as_array(two_wheel=s.two_wheel) for s in scenarios])
+        plant = self.plant_inputs(scenarios, substeps_scale)
+        surfaces, roads, state, outputs = plant.surfaces, plant.roads, plant.state, plant.outputs
+        substeps, bike_params = plant.substeps, plant.bike_params
         sensor_params = np.stack([model.sensor.as_array(seed=s.seed) for s in scenarios])
         rear_sensor_params = np.stack(
             [model.sensor.as_array(seed=rear_sensor_seed(s.seed)) for s in scenarios]
@@ -314,16 +341,6 @@ class BatchRunner:
         steps = int(max_steps.max()) if record else 0
         traces = np.full((count, steps, TRACE_COUNT), np.nan) if record else np.zeros((0, 0, 0))
         kpis = np.zeros((count, KPI_COUNT))
-        for i in range(count):
-            bd.update_outputs(
-                i,
-                state,
-                outputs,
-                surfaces,
-                roads,
-                model.road_settings.spacing_m,
-                bike_params[i],
-            )
         _run_batch(
             state,
             outputs,
@@ -570,9 +587,15 @@ def _run_episode(
             locked = True
         speed = row[bd.S_SPEED]
         if not stopped and speed <= stop_speed:
-            fraction = (previous_speed - stop_speed) / max(previous_speed - speed, 1e-12)
-            distance = previous_position + fraction * (row[bd.S_POSITION] - previous_position)
-            stop_time = time_s + fraction * period
+            distance, stop_time = stop_crossing(
+                previous_position,
+                row[bd.S_POSITION],
+                previous_speed,
+                speed,
+                stop_speed,
+                time_s,
+                period,
+            )
             end_time = stop_time
             stopped = True
             if not bd.rear_lifted(row):
@@ -616,6 +639,19 @@ def _run_episode(
     kpis[i, K_MAX_PITCH_DEG] = math.degrees(max_pitch)
     kpis[i, K_MAX_REAR_LIFT_M] = max_lift
     kpis[i, K_REAR_LIFT_TIME_S] = lift_time
+
+
+@njit
+def stop_crossing(
+    previous_position_m, position_m, previous_speed_mps, speed_mps, stop_speed_mps, time_s, period_s
+):
+    """Distance and time at which the speed crossed the stop speed within the last period.
+
+    Linear interpolation between the states at ``time_s`` and ``time_s + period_s``.
+    """
+    fraction = (previous_speed_mps - stop_speed_mps) / max(previous_speed_mps - speed_mps, 1e-12)
+    distance = previous_position_m + fraction * (position_m - previous_position_m)
+    return distance, time_s + fraction * period_s
 
 
 @njit

@@ -22,6 +22,7 @@ from ebike_abs_controller.tyre import SURFACES
 from ebike_abs_plant.road import FLAT, ROAD_CLASSES
 from ebike_abs_plant.scenario import MODELS
 from ebike_abs_tuner.batch_runner import BatchRunner
+from ebike_abs_tuner.supply_bound import references
 
 CONTROLLERS = ('cbm', 'bangbang', 'oracle')
 
@@ -86,8 +87,13 @@ def run(args: argparse.Namespace) -> dict[str, object]:
     if args.window_s < 0.0:
         raise ConfigError(f'--window-s must be >= 0, got {args.window_s}')
     episode = runner.run([scenario], [controller], window_s=args.window_s).episode(0)
+    abs_off = settings.controller_params('none')
+    yardsticks = references(
+        runner, scenario, abs_off, episode['braking_distance_m'], window_s=args.window_s
+    )
     return {
         **episode,
+        **yardsticks,
         'scenario': {
             'surface': scenario.surface,
             'road_class': scenario.road_class,

@@ -8,11 +8,18 @@ along the road: ``((x_m, surface), ...)``, the surface from each x on
 (:mod:`ebike_abs_plant.road_surface`; x increasing, > 0). ``model`` is the plant model:
 ``two_wheel`` (rear wheel and pitch, issue 11; the default of ``config/simulation.yaml``) or
 ``single_wheel`` (the thesis's front wheel, reproducing it and round 1 exactly).
+
+For the robust tuner's scenario distribution (batch runner only; the plant node always runs
+the defaults): ``mass_scale`` scales the bike + rider mass (total and sprung mass and the pitch
+inertia; the unsprung wheel stays), ``sensor_seed`` (-1: ``seed``) seeds the wheel-speed
+sensors' edge noise apart from the road, and ``front_wheel_phase_rad`` / ``rear_wheel_phase_rad``
+set where the tone wheels start relative to their sensors (the wheels' initial angles).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+import math
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from ebike_abs_controller.config import (
@@ -33,6 +40,11 @@ KMH_PER_MPS = 3.6
 MODELS = ('two_wheel', 'single_wheel')
 
 
+def _range(minimum: float | None, maximum: float | None) -> dict[str, object]:
+    """Range metadata of :func:`~ebike_abs_controller.config.bounded`, for a field with default."""
+    return {'minimum': minimum, 'maximum': maximum, 'strict_min': False}
+
+
 @dataclass(frozen=True)
 class Scenario:
     """One braking episode's conditions."""
@@ -48,6 +60,10 @@ class Scenario:
     rear_sensor: bool = True
     mu_jumps: MuJumps = ()
     model: str = 'two_wheel'
+    mass_scale: float = field(default=1.0, metadata=_range(0.5, 2.0))
+    sensor_seed: int = field(default=-1, metadata=_range(-1, None))
+    front_wheel_phase_rad: float = field(default=0.0, metadata=_range(0.0, 2.0 * math.pi))
+    rear_wheel_phase_rad: float = field(default=0.0, metadata=_range(0.0, 2.0 * math.pi))
 
     def __post_init__(self) -> None:
         check_ranges(self)
@@ -66,6 +82,11 @@ class Scenario:
                 f'stop_speed_kmh {self.stop_speed_kmh} must be below initial_speed_kmh '
                 f'{self.initial_speed_kmh}'
             )
+
+    @property
+    def noise_seed(self) -> int:
+        """Seed of the wheel-speed sensors' noise: ``sensor_seed``, or ``seed`` when -1."""
+        return self.seed if self.sensor_seed < 0 else self.sensor_seed
 
     @property
     def initial_speed_mps(self) -> float:

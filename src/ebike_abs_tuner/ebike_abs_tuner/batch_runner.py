@@ -230,6 +230,23 @@ class BatchResult:
         return {name: rows[:, c] for c, name in enumerate(TRACE_CHANNELS)}
 
 
+def with_mass_scale(bike: BikeParams, scale: float) -> BikeParams:
+    """``bike`` with the bike + rider mass scaled by ``scale`` (``Scenario.mass_scale``).
+
+    The total and sprung mass and the pitch inertia (same radius of gyration) scale; the
+    unsprung mass (wheel, fork lowers) and the geometry stay.
+    """
+    if scale == 1.0:
+        return bike
+    vehicle = dataclasses.replace(
+        bike.vehicle,
+        total_mass_kg=bike.vehicle.total_mass_kg * scale,
+        sprung_mass_kg=bike.vehicle.sprung_mass_kg * scale,
+        pitch_inertia_kgm2=bike.vehicle.pitch_inertia_kgm2 * scale,
+    )
+    return dataclasses.replace(bike, vehicle=vehicle)
+
+
 @dataclass(frozen=True)
 class PlantInputs:
     """Per-episode plant set-up of N scenarios (:meth:`BatchRunner.plant_inputs`)."""
@@ -273,8 +290,15 @@ class BatchRunner:
             road_height_m=roads[:, 0],
             rear_wheel_radius_m=vehicle.rear_wheel_radius_m,
         )
+        state[:, bd.S_WHEEL_ANGLE] = [s.front_wheel_phase_rad for s in scenarios]
+        state[:, bd.S_REAR_WHEEL_ANGLE] = [s.rear_wheel_phase_rad for s in scenarios]
         outputs = np.zeros((len(scenarios), bd.OUTPUT_COUNT))
-        bike_params = np.stack([model.bike.as_array(two_wheel=s.two_wheel) for s in scenarios])
+        bike_params = np.stack(
+            [
+                with_mass_scale(model.bike, s.mass_scale).as_array(two_wheel=s.two_wheel)
+                for s in scenarios
+            ]
+        )
         for i in range(len(scenarios)):
             bd.update_outputs(
                 i, state, outputs, surfaces, roads, model.road_settings.spacing_m, bike_params[i]
@@ -319,9 +343,9 @@ class BatchRunner:
         plant = self.plant_inputs(scenarios, substeps_scale)
         surfaces, roads, state, outputs = plant.surfaces, plant.roads, plant.state, plant.outputs
         substeps, bike_params = plant.substeps, plant.bike_params
-        sensor_params = np.stack([model.sensor.as_array(seed=s.seed) for s in scenarios])
+        sensor_params = np.stack([model.sensor.as_array(seed=s.noise_seed) for s in scenarios])
         rear_sensor_params = np.stack(
-            [model.sensor.as_array(seed=rear_sensor_seed(s.seed)) for s in scenarios]
+            [model.sensor.as_array(seed=rear_sensor_seed(s.noise_seed)) for s in scenarios]
         )
         rear_present = np.array([s.rear_sensor for s in scenarios], dtype=np.bool_)
         controller_params = np.stack([c.as_array() for c in controllers])

@@ -43,4 +43,8 @@ def test_graph_braking_distance_equals_the_batch_runners(scenario, controller, t
         f'({100 * (got - expected) / expected:+.3f} %)'
     )
     assert graph.kpis['release_cycles'] == batch['release_cycles']
+    # two-wheel model (the default): wet at 70 bar lifts the rear, and ABS off pitches over
+    assert graph.kpis['pitch_over'] == batch['pitch_over']
+    assert graph.kpis['max_pitch_deg'] == pytest.approx(batch['max_pitch_deg'], abs=0.05)
+    assert graph.kpis['rear_lift_time_s'] == pytest.approx(batch['rear_lift_time_s'], abs=0.0015)
     assert graph.kpis['stop_time_s'] == pytest.approx(batch['stop_time_s'], rel=TOLERANCE)

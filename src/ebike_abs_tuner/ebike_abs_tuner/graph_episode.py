@@ -117,6 +117,10 @@ TRACE_FIELDS = (
     'fx_n',
     'fz_n',
     'finished',
+    'rear_normal_force_n',
+    'pitch_angle_rad',
+    'rear_lift_m',
+    'pitched_over',
 )
 
 OUTPUT_TAIL_LINES = 15
@@ -772,6 +776,10 @@ class _Observer:
                 message.longitudinal_force_n,
                 message.normal_force_n,
                 message.finished,
+                message.rear_normal_force_n,
+                message.pitch_angle_rad,
+                message.rear_lift_m,
+                message.pitched_over,
             )
         )
         now = time.monotonic()
@@ -907,6 +915,7 @@ def run_graph_episode(
         stop_speed_mps=request.scenario.stop_speed_mps,
         window_s=request.window_s,
     )
+    kpis.update(pitch_kpis(trace))
     steps = trace['step']
     return EpisodeResult(
         kpis=kpis,
@@ -917,6 +926,21 @@ def run_graph_episode(
         total_wall_time_s=time.monotonic() - started_s,
         missing_states=int(steps[-1] - steps[0] + 1 - steps.size),
     )
+
+
+def pitch_kpis(trace: dict[str, np.ndarray]) -> dict[str, float | bool]:
+    """The batch runner's pitch KPIs from a graph trace (two-wheel model; 0 single-wheel).
+
+    ``rear_lift_time_s`` counts the periods that end with the rear wheel in the air.
+    """
+    pitch = trace['pitch_angle_rad']
+    period_s = float(np.median(np.diff(trace['time_s']))) if pitch.size > 1 else 0.0
+    return {
+        'pitch_over': bool(np.any(trace['pitched_over'] > 0.5)),
+        'max_pitch_deg': float(np.degrees(pitch.max(initial=0.0))),
+        'max_rear_lift_m': float(trace['rear_lift_m'].max(initial=0.0)),
+        'rear_lift_time_s': float(np.count_nonzero(pitch[1:] > 0.0) * period_s),
+    }
 
 
 class _EpisodeLoop:

@@ -398,6 +398,29 @@ def test_plant_node_mu_jumps(ros_context, ros_executor, make_node, add_node):
     assert state.position_m > 0.05 and state.peak_friction == pytest.approx(0.1, abs=1e-6)
 
 
+def test_plant_episode_ends_at_pitch_over_with_the_pitch_fields():
+    # the plant node's episode (two-wheel default): dry, 70 bar, ABS off goes over the bars
+    models = PlantModels.load()
+    scenario = models.simulation.default_scenario.with_changes(surface='dry', road_class='flat')
+    assert scenario.model == 'two_wheel'
+    episode = PlantEpisode(scenario, models, 70.0)
+    lifted_at = None
+    while not episode.finished:
+        episode.advance(True, False)
+        message = episode.message(seconds_stamp(episode.time_s))
+        if lifted_at is None and message.rear_lift_m > 0.0:
+            lifted_at = message
+    assert lifted_at is not None and lifted_at.rear_normal_force_n == 0.0
+    assert lifted_at.pitch_rate_radps > 0.0 and lifted_at.speed_mps > scenario.stop_speed_mps
+    assert message.finished and message.pitched_over and episode.pitched_over
+    assert message.pitch_angle_rad >= models.bike.pitch_over_angle_rad
+    wheelbase = models.bike.vehicle.wheelbase_m
+    assert message.rear_lift_m == pytest.approx(wheelbase * math.sin(message.pitch_angle_rad))
+    assert message.speed_mps < scenario.stop_speed_mps  # it went over after reaching 8 km/h
+    # the lifted rear wheel kept spinning (bearing drag only) while the bike stopped
+    assert message.rear_wheel_speed_radps > 0.8 * lifted_at.rear_wheel_speed_radps
+
+
 # ---------------------------------------------------------------- wheel_speed_sensor
 
 

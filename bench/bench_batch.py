@@ -74,7 +74,7 @@ def python_loop(runner: BatchRunner, scenario, controller) -> float:
     )
     outputs = np.zeros((1, bd.OUTPUT_COUNT))
     tyres = segment_table([(scenario.surface, scenario.mu_jumps)], model.tyres)
-    bike = model.bike.as_array()
+    bike = model.bike.as_array(two_wheel=scenario.two_wheel)
     bd.update_outputs(0, state, outputs, tyres, roads, model.road_settings.spacing_m, bike)
     kpis = np.zeros_like(result.kpis)
     _run_episode.py_func(
@@ -90,7 +90,7 @@ def python_loop(runner: BatchRunner, scenario, controller) -> float:
         tyres,
         roads,
         model.road_settings.spacing_m,
-        bike,
+        bike[None, :],
         model.sensor.as_array(seed=scenario.seed)[None, :],
         model.sensor.as_array(seed=rear_sensor_seed(scenario.seed))[None, :],
         np.array([scenario.rear_sensor]),
@@ -123,7 +123,7 @@ def solve_ivp_episode(runner: BatchRunner, scenario, controller) -> float:
     """One episode with LSODA integrating :func:`bike_dynamics.state_derivative` per period."""
     model = runner.model
     period = model.simulation.control_period_s
-    bike = model.bike.as_array()
+    bike = model.bike.as_array(two_wheel=scenario.two_wheel)
     tyre = model.tyres[scenario.surface].as_array()
     road = model.road_profile(scenario)
     spacing = model.road_settings.spacing_m
@@ -178,10 +178,12 @@ def main() -> None:
 
     single = candidates[:1]
     batch_per_episode = generation_s / 50
-    loop_s = best_of(1, lambda: python_loop(runner, wet, single[0]))
-    ivp_s = best_of(1, lambda: solve_ivp_episode(runner, wet, single[0]))
-    batch_d = runner.run([wet], single).braking_distance_m[0]
-    ivp_d = solve_ivp_episode(runner, wet, single[0])
+    # the ODE check integrates the thesis's single-wheel model, without a rear sensor stream
+    ode_wet = wet.with_changes(model='single_wheel', rear_sensor=False)
+    loop_s = best_of(1, lambda: python_loop(runner, ode_wet, single[0]))
+    ivp_s = best_of(1, lambda: solve_ivp_episode(runner, ode_wet, single[0]))
+    batch_d = runner.run([ode_wet], single).braking_distance_m[0]
+    ivp_d = solve_ivp_episode(runner, ode_wet, single[0])
     print(
         f'per wet episode: batch {batch_per_episode * 1e3:.2f} ms, python loop of the same '
         f'cores {loop_s * 1e3:.0f} ms (x{loop_s / batch_per_episode:.0f}), solve_ivp LSODA '

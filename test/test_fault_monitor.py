@@ -10,6 +10,7 @@ from ebike_abs_controller.fault_monitor import (
     FAULT_NONE,
     FAULT_OUT_OF_ORDER,
     FAULT_SENSOR_TIMEOUT,
+    MAX_STAMP_LEAD_S,
     FaultMonitor,
     FaultSettings,
 )
@@ -85,16 +86,66 @@ def test_out_of_order_stamp_is_rejected(stamp):
     feed(mon, 0, 5)  # last stamp 4 ms
     assert not mon.check_sample(stamp, 20.0, True, 0.005)
     assert mon.fault_code == FAULT_OUT_OF_ORDER
-    assert f'{stamp:.6f} s, not later than the previous one at 0.004000 s' in mon.fault_text
+    assert f'{stamp:.6f} s, not later than the newest accepted one at 0.004000 s' in mon.fault_text
     assert mon.rejected_count == 1
 
 
-def test_restarted_time_base_recovers_from_its_second_sample():
+def test_a_stale_sample_does_not_become_the_reference():
     mon = monitor(recovery=3)
-    feed(mon, 100, 10)
-    # the sender restarts at 0: the first sample is out of order, the next ones are accepted
-    assert feed(mon, 0, 4) == [False, True, True, True]
+    feed(mon, 0, 600)  # newest accepted: 599 ms
+    # one sample 0.5 s in the past, then one still older than the newest accepted: both rejected
+    assert not mon.check_sample(0.099, 20.0, True, 0.6)
+    assert not mon.check_sample(0.300, 20.0, True, 0.6)
+    assert 'not later than the newest accepted one at 0.599000 s' in mon.fault_text
+    assert feed(mon, 600, 3) == [True, True, True]
+    assert not mon.faulted and mon.rejected_count == 2
+
+
+def test_a_sample_stamped_far_in_the_future_is_rejected_and_the_next_one_accepted():
+    mon = monitor(recovery=2)
+    feed(mon, 0, 10)
+    assert not mon.check_sample(1000.010, 20.0, True, 0.010)
+    assert mon.fault_code == FAULT_OUT_OF_ORDER
+    assert 'received 0.001000 s after it (a stamp may lead by at most 0.1 s)' in mon.fault_text
+    assert feed(mon, 11, 2) == [True, True]  # the correct stamps go on
     assert not mon.faulted and mon.rejected_count == 1
+
+
+def test_the_forward_bound_follows_the_receipt_time():
+    mon = monitor()
+    feed(mon, 0, 10)  # newest accepted at 9 ms, received at 9 ms
+    lead_limit_s = 0.009 + MAX_STAMP_LEAD_S
+    assert not mon.check_sample(lead_limit_s + 0.001, 20.0, True, 0.009)  # 0.101 s early
+    assert mon.check_sample(lead_limit_s - 0.001, 20.0, True, 0.009)  # 0.099 s early: jitter
+    # a dropout of 2 s: stamps and receipts advance together, accepted whatever its length
+    assert mon.check_sample(2.5, 20.0, True, 2.5)
+    # a burst queued on the way: 50 samples received at the same instant, 1 ms apart
+    assert all(mon.check_sample(2.5 + k * PERIOD_S, 20.0, True, 2.6) for k in range(1, 51))
+    assert mon.rejected_count == 1
+
+
+@pytest.mark.parametrize('new_base_s', [0.0, 50.0])  # restarted at 0; clock set forward
+def test_a_new_time_base_is_adopted_after_a_run_of_ordered_samples(new_base_s):
+    mon = monitor(recovery=3)
+    feed(mon, 100, 10)  # stamps and receipts 0.100-0.109 s
+    accepted = [
+        mon.check_sample(new_base_s + k * PERIOD_S, 20.0, True, 0.110 + k * PERIOD_S)
+        for k in range(6)
+    ]
+    # two rejected, the third of the run is adopted; two more accepted samples clear the fault
+    assert accepted == [False, False, True, True, True, True]
+    assert not mon.faulted and mon.rejected_count == 2
+
+
+def test_stale_samples_between_good_ones_never_form_a_new_time_base():
+    mon = monitor(recovery=2)
+    feed(mon, 500, 10)
+    results = []
+    for k in range(510, 530):  # a delayed copy of the stream interleaved with the live one
+        results.append(mon.check_sample((k - 400) * PERIOD_S, 20.0, True, k * PERIOD_S))
+        results.append(mon.check_sample(k * PERIOD_S, 20.0, True, k * PERIOD_S))
+    assert results == [False, True] * 20
+    assert mon.rejected_count == 20
 
 
 def test_non_finite_stamp_is_rejected():

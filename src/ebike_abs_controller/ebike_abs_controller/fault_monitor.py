@@ -6,9 +6,24 @@ their wheel-speed signal is implausible. Faults (codes = ``ebike_abs_msgs/AbsSta
 
 * ``FAULT_INVALID_SAMPLE``: a sample flagged valid whose speed is NaN, infinite or negative, or
   whose time stamp is not finite. The sample is rejected and counted.
-* ``FAULT_OUT_OF_ORDER``: a sample stamped no later than the sample before it (duplicate or
-  reordered message, or a restarted sender). It is rejected and counted, and becomes the
-  reference for the next sample, so a restarted time base is accepted from its second sample on.
+* ``FAULT_OUT_OF_ORDER``: a sample whose stamp does not fit the stream. Stamps are checked
+  against the newest *accepted* stamp, never against a rejected sample, so one bad stamp cannot
+  move the reference:
+
+  - stamped no later than the newest accepted sample (a duplicate, a reordered or a stale
+    message, or a restarted sender);
+  - stamped too far ahead (a corrupt stamp, e.g. 1000 s in the future): the stamp may advance
+    over the newest accepted one by at most the receipt time that passed since that sample plus
+    :data:`MAX_STAMP_LEAD_S` (0.1 s: a sample may be late by up to that, never early). A
+    dropout of any length stays accepted, since its stamps and its receipts advance together.
+
+  Such a sample is rejected and counted. A sender whose time base really changed (restarted at
+  0, or its clock set) is adopted once ``fault_recovery_samples`` consecutive rejected samples
+  (at least 2) are in order among themselves (each later than the one before it, within the
+  same lead bound):
+  from then on its stamps are the reference, and the fault clears after another
+  ``fault_recovery_samples`` accepted samples. A lone stale or future sample never forms such a
+  run, since the next good sample is accepted and breaks it.
 * ``FAULT_SENSOR_TIMEOUT``: no valid sample received for longer than ``sensor_timeout_s``
   (checked by :meth:`FaultMonitor.check_timeout`, which the node calls from a timer). Armed by
   the first valid sample, so a node started before its sensor reports no fault.
@@ -34,6 +49,11 @@ FAULT_OUT_OF_ORDER = 3
 FAULT_NAMES = ('NONE', 'SENSOR_TIMEOUT', 'INVALID_SAMPLE', 'OUT_OF_ORDER')
 
 _TIME_EPS_S = 1e-9
+#: How much later than the receipt times suggest a stamp may be, s (module docstring): the
+#: stamp of a sample may lead the newest accepted stamp by the receipt time passed since that
+#: sample plus this. 0.1 s covers delivery jitter (a sample stuck 0.1 s in a queue arrives with
+#: the same stamp gap but a shorter receipt gap) and rejects any corrupt stamp beyond it.
+MAX_STAMP_LEAD_S = 0.1
 
 
 @dataclass(frozen=True)
@@ -74,7 +94,11 @@ class FaultMonitor:
         """Start over: no fault, nothing received (the rejected count is kept)."""
         self.fault_code = FAULT_NONE
         self.fault_text = ''
-        self._previous_stamp_s = -math.inf
+        self._newest_stamp_s = -math.inf  # newest accepted stamp
+        self._newest_receipt_s = -math.inf  # when that sample was received
+        self._candidate_stamp_s = -math.inf  # newest of the current run of rejected stamps
+        self._candidate_receipt_s = -math.inf
+        self._candidate_samples = 0  # length of that run (a new time base once it is long)
         self._last_valid_receipt_s: float | None = None
         self._good_samples = 0
 
@@ -108,15 +132,10 @@ class FaultMonitor:
             self.rejected_count += 1
             self._raise(FAULT_INVALID_SAMPLE, f'wheel-speed sample stamp {stamp_s!r} is not finite')
             return False
-        previous_s = self._previous_stamp_s
-        self._previous_stamp_s = stamp_s
-        if stamp_s <= previous_s:
+        order_problem = self._order_problem(stamp_s, receipt_s)
+        if order_problem is not None and not self._adopts_time_base(stamp_s, receipt_s):
             self.rejected_count += 1
-            self._raise(
-                FAULT_OUT_OF_ORDER,
-                f'wheel-speed sample stamped {stamp_s:.6f} s, not later than the previous one '
-                f'at {previous_s:.6f} s',
-            )
+            self._raise(FAULT_OUT_OF_ORDER, order_problem)
             return False
         if valid and not (math.isfinite(omega_radps) and omega_radps >= 0.0):
             self.rejected_count += 1
@@ -126,6 +145,8 @@ class FaultMonitor:
                 'non-negative number',
             )
             return False
+        self._newest_stamp_s, self._newest_receipt_s = stamp_s, receipt_s
+        self._candidate_samples = 0
         if valid:
             self._last_valid_receipt_s = receipt_s
             if self.faulted:
@@ -134,6 +155,36 @@ class FaultMonitor:
                     self.fault_code = FAULT_NONE
                     self.fault_text = ''
         return True
+
+    def _order_problem(self, stamp_s: float, receipt_s: float) -> str | None:
+        """Why ``stamp_s`` does not follow the newest accepted stamp (None: it does)."""
+        newest_s = self._newest_stamp_s
+        if stamp_s <= newest_s:
+            return (
+                f'wheel-speed sample stamped {stamp_s:.6f} s, not later than the newest accepted '
+                f'one at {newest_s:.6f} s'
+            )
+        lead_s = _stamp_lead_s(stamp_s, receipt_s, newest_s, self._newest_receipt_s)
+        if lead_s > MAX_STAMP_LEAD_S:
+            return (
+                f'wheel-speed sample stamped {stamp_s:.6f} s, {stamp_s - newest_s:.6f} s after '
+                f'the newest accepted one at {newest_s:.6f} s but received '
+                f'{receipt_s - self._newest_receipt_s:.6f} s after it (a stamp may lead by at '
+                f'most {MAX_STAMP_LEAD_S:g} s)'
+            )
+        return None
+
+    def _adopts_time_base(self, stamp_s: float, receipt_s: float) -> bool:
+        """Extend the run of rejected, mutually ordered stamps; True once it is a new time base."""
+        lead_s = _stamp_lead_s(
+            stamp_s, receipt_s, self._candidate_stamp_s, self._candidate_receipt_s
+        )
+        in_order = self._candidate_samples > 0 and (
+            stamp_s > self._candidate_stamp_s and lead_s <= MAX_STAMP_LEAD_S
+        )
+        self._candidate_samples = self._candidate_samples + 1 if in_order else 1
+        self._candidate_stamp_s, self._candidate_receipt_s = stamp_s, receipt_s
+        return self._candidate_samples >= max(self.settings.fault_recovery_samples, 2)
 
     def check_timeout(self, now_s: float) -> bool:
         """Raise FAULT_SENSOR_TIMEOUT if no valid sample came for too long; True when raised now."""
@@ -148,3 +199,12 @@ class FaultMonitor:
             f'(sensor_timeout_s {self.settings.sensor_timeout_s:g})',
         )
         return True
+
+
+def _stamp_lead_s(
+    stamp_s: float, receipt_s: float, since_stamp_s: float, since_receipt_s: float
+) -> float:
+    """How much more the stamp advanced than the receipt time since the reference sample, s."""
+    if not math.isfinite(since_stamp_s):
+        return 0.0  # no reference yet: any first stamp is fine
+    return (stamp_s - since_stamp_s) - max(receipt_s - since_receipt_s, 0.0)

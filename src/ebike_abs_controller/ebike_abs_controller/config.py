@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import re
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, TypeVar
@@ -67,17 +68,64 @@ def config_path(package: str, filename: str) -> Path:
     return config_dir(package) / filename
 
 
+#: YAML 1.2 floats that YAML 1.1 (PyYAML) reads as strings: an exponent without a dot in the
+#: mantissa or without a sign (1e30, 1.0e30, 2.5E-3 already is a float in both).
+_EXPONENT_FLOAT = re.compile(r'^[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9_]+)[eE][-+]?[0-9]+$')
+
+
+class ConfigLoader(yaml.SafeLoader):
+    """``yaml.SafeLoader`` that refuses duplicate keys and reads 1e30-style numbers as floats."""
+
+    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict[Any, Any]:
+        """Build a mapping; a key given twice is a ``ConstructorError`` at the second one."""
+        seen: dict[Any, yaml.Mark] = {}
+        for key_node, _ in node.value:
+            if key_node.tag == 'tag:yaml.org,2002:merge':
+                continue
+            key = self.construct_object(key_node, deep=True)
+            try:
+                first = seen.setdefault(key, key_node.start_mark)
+            except TypeError:  # an unhashable key: construct_mapping names it
+                continue
+            if first is not key_node.start_mark:
+                raise yaml.constructor.ConstructorError(
+                    None,
+                    None,
+                    f'duplicate key {key!r} (first given on line {first.line + 1}); '
+                    'give each key once',
+                    key_node.start_mark,
+                )
+        return super().construct_mapping(node, deep=deep)
+
+
+ConfigLoader.add_implicit_resolver(
+    'tag:yaml.org,2002:float', _EXPONENT_FLOAT, list('-+0123456789.')
+)
+
+
+def parse_yaml(text: str, source: str) -> Any:
+    """Parse ``text`` with :class:`ConfigLoader`; a ConfigError names ``source`` and the line."""
+    try:
+        return yaml.load(text, Loader=ConfigLoader)  # a SafeLoader: no arbitrary objects
+    except yaml.MarkedYAMLError as error:
+        mark = error.problem_mark or error.context_mark
+        where = f' (line {mark.line + 1}, column {mark.column + 1})' if mark is not None else ''
+        problem = error.problem or error.context or 'malformed YAML'
+        raise ConfigError(f'{source} is not valid YAML: {problem}{where}') from None
+    except yaml.YAMLError as error:
+        raise ConfigError(f'{source} is not valid YAML: {error}') from None
+
+
 def load_yaml(path: str | Path) -> dict[str, Any]:
-    """Read a YAML mapping, with a clear error for a missing or malformed file."""
+    """Read a YAML mapping, with a clear one-line error for a missing or malformed file."""
     path = Path(path)
     try:
         text = path.read_text()
     except OSError as error:
         raise ConfigError(f'cannot read config file {path}: {error.strerror}') from None
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as error:
-        raise ConfigError(f'config file {path} is not valid YAML: {error}') from None
+    except UnicodeDecodeError:
+        raise ConfigError(f'config file {path} is not a text (UTF-8) file') from None
+    data = parse_yaml(text, f'config file {path}')
     if not isinstance(data, dict):
         raise ConfigError(f'config file {path} must hold a mapping, not {type(data).__name__}')
     return data

@@ -197,7 +197,7 @@ def test_repeated_step_is_answered_again_and_step_zero_resets(cbm_peer):
         (math.nan, AbsStatus.FAULT_INVALID_SAMPLE, 'wheel speed nan rad/s'),
         (math.inf, AbsStatus.FAULT_INVALID_SAMPLE, 'wheel speed inf rad/s'),
         (-3.0, AbsStatus.FAULT_INVALID_SAMPLE, 'wheel speed -3.0 rad/s'),
-        ('out_of_order', AbsStatus.FAULT_OUT_OF_ORDER, 'not later than the previous one'),
+        ('out_of_order', AbsStatus.FAULT_OUT_OF_ORDER, 'not later than the newest accepted one'),
     ],
 )
 def test_invalid_sample_gives_apply_and_a_fault_until_valid_samples_resume(

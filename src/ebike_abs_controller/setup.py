@@ -47,8 +47,8 @@ setup(
     extras_require={'test': ['pytest']},
     entry_points={
         'console_scripts': [
-            'cbm = ebike_abs_controller.cbm_node:main',
-            'reference_controller = ebike_abs_controller.reference_controller_node:main',
+            'cbm = ebike_abs_controller.entry_points:cbm',
+            'reference_controller = ebike_abs_controller.entry_points:reference_controller',
         ],
     },
 )

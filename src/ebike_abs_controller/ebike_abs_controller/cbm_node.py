@@ -425,6 +425,12 @@ class AbsControllerNode(Node):
         where = f'{self.get_name()} parameters'
         for name, spec in self._specs.items():
             spec.check(values[name])
+        if 'r_boundaries' in self._settings_names and not values['r_boundaries']:
+            # rclpy gives an empty list override (-p "r_boundaries:=[]") no type: None
+            raise ParameterError(
+                f'parameter r_boundaries = [] names no boundary: give at least one of '
+                f'{list(R_BOUNDARIES)}'
+            )
         settings = dataclasses.asdict(self._defaults.settings)
         settings.update({name: values[name] for name in self._settings_names})
         controller_settings = from_mapping(ControllerSettings, settings, where)

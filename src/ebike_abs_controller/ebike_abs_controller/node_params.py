@@ -12,11 +12,14 @@ with :data:`EXIT_BAD_PARAMETER` instead of printing a traceback.
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import enum
 import math
 import os
 import re
-from collections.abc import Callable, Iterable, Mapping
+import signal
+import sys
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -31,12 +34,14 @@ from rcl_interfaces.msg import (
 )
 from rclpy.context import Context
 from rclpy.exceptions import (
+    InvalidHandle,
     InvalidParameterTypeException,
     InvalidParameterValueException,
     ParameterException,
 )
 from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedExecutor
 from rclpy.experimental import EventsExecutor
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import (
@@ -47,11 +52,16 @@ from rclpy.qos import (
     qos_profile_sensor_data,
 )
 
-from ebike_abs_controller.config import ConfigError
+from ebike_abs_controller.config import ConfigError, load_yaml
+
+RCLError = _rclpy.RCLError
 
 ParameterValue = bool | int | float | str
 
 EXIT_BAD_PARAMETER = 2
+EXIT_INTERRUPTED = 130  # 128 + SIGINT, as a shell reports a Ctrl-C
+CHECK_CONFIG_FLAG = '--check-config'  # run_node: build the node, report, exit
+CONFIGURATION_VALID = 'configuration valid'
 EXECUTOR_ENV = 'EBIKE_ABS_EXECUTOR'
 EXECUTORS = ('events', 'single_threaded')
 # EventsExecutor.spin_once() without a timeout blocks in C++ holding the GIL (rclpy 7.1.6, which is
@@ -251,10 +261,19 @@ def spin(node: Node, executor: Executor) -> None:
         executor.remove_node(node)
 
 
-def report_startup_error(node_name: str, error: Exception) -> int:
-    """Log why a node could not start (no traceback), shut rclpy down, return the exit code."""
-    rclpy.logging.get_logger(node_name).error(f'cannot start: {error}')
-    rclpy.try_shutdown()
+def report_startup_error(
+    node_name: str, error: Exception | str, *, initialised: bool = True
+) -> int:
+    """Log why a node could not start (one line, no traceback), shut rclpy down, return 2.
+
+    ``initialised``: whether rclpy.init succeeded (else the line goes straight to stderr, as
+    rcl's logging is not set up).
+    """
+    if initialised:
+        rclpy.logging.get_logger(node_name).error(f'cannot start: {error}')
+        rclpy.try_shutdown()
+    else:
+        print(f'[ERROR] [{node_name}]: cannot start: {error}', file=sys.stderr)
     return EXIT_BAD_PARAMETER
 
 
@@ -389,21 +408,147 @@ def stream_qos(reliable: bool) -> QoSProfile:
 def run_node(node_factory: Callable[[], Node], node_name: str, args: list[str] | None) -> int:
     """``main()`` of every node, the ros2/demos (Jazzy) pattern; returns the exit code.
 
-    rclpy.init, build the node (a bad parameter: one line naming it, exit code 2), spin until
-    shutdown or Ctrl-C (KeyboardInterrupt, ExternalShutdownException), then destroy the node and
-    ``try_shutdown``. The exit code is the node's ``exit_code`` attribute if it has one, else 0.
+    rclpy.init, build the node, spin until shutdown or Ctrl-C (KeyboardInterrupt,
+    ExternalShutdownException), then destroy the node and ``try_shutdown``. The exit code is the
+    node's ``exit_code`` attribute if it has one, else 0.
+
+    Bad input never gives a traceback, but one line and exit code 2 (:data:`EXIT_BAD_PARAMETER`):
+    a ``--params-file`` that is missing or not YAML, a malformed ``-p`` / ``-r`` rule (rcl's
+    ``RCLError`` from ``rclpy.init``), a bad parameter or config file (ConfigError while the node
+    is built). A Ctrl-C while the node starts ends it with one line and 130. An ``-p`` override of
+    a parameter the node does not declare is warned about with the closest declared name (rclpy
+    ignores it silently). SIGHUP (a closed terminal) is handled as Ctrl-C.
+
+    ``--check-config`` before ``--ros-args``: build the node (every parameter and config file
+    checked as for a run), log ``configuration valid`` and exit 0 without spinning; a refusal
+    exits 2 as above. ``braking_test`` checks its nodes this way before it starts an episode.
     """
-    rclpy.init(args=args)
+    ros_args = list(sys.argv[1:] if args is None else args)
+    check_only = CHECK_CONFIG_FLAG in ros_args[: _ros_args_start(ros_args)]
+    problem = ros_arguments_problem(ros_args)
+    if problem is not None:
+        return report_startup_error(node_name, problem, initialised=False)
+    try:
+        rclpy.init(args=args)
+    except RCLError as error:
+        return report_startup_error(node_name, rcl_error_text(error), initialised=False)
+    except KeyboardInterrupt:
+        return report_interrupted(node_name)
     try:
         node = node_factory()
         executor = make_executor()
     except ConfigError as error:
         return report_startup_error(node_name, error)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        return report_interrupted(node_name)
+    except (RCLError, InvalidHandle, RuntimeError):
+        if rclpy.ok():
+            raise
+        return report_interrupted(node_name)  # a Ctrl-C shut the context down while building
+    warn_unknown_overrides(node, ros_args)
+    if check_only:
+        node.get_logger().info(CONFIGURATION_VALID)
+        node.destroy_node()
+        rclpy.try_shutdown()
+        return 0
+    previous_hangup = signal.signal(signal.SIGHUP, _interrupt)
     try:
         spin(node, executor)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
+        signal.signal(signal.SIGHUP, previous_hangup)
         node.destroy_node()
         rclpy.try_shutdown()
     return int(getattr(node, 'exit_code', 0))
+
+
+def _ros_args_start(arguments: Sequence[str]) -> int:
+    """Index of the first ``--ros-args`` (the length when there is none)."""
+    return list(arguments).index('--ros-args') if '--ros-args' in arguments else len(arguments)
+
+
+def _interrupt(signum: int, frame: object) -> None:
+    """SIGHUP handler: unwind as a Ctrl-C does."""
+    raise KeyboardInterrupt
+
+
+def report_interrupted(node_name: str) -> int:
+    """One line for a Ctrl-C while the node starts; shut rclpy down; return 130."""
+    print(f'[{node_name}] interrupted while starting', file=sys.stderr)
+    rclpy.try_shutdown()
+    return EXIT_INTERRUPTED
+
+
+def ros_argument_values(ros_args: Sequence[str], flags: tuple[str, ...]) -> list[str]:
+    """Values following ``flags`` (e.g. ``-p``, ``--param``) within the ``--ros-args`` sections."""
+    values, inside, arguments = [], False, list(ros_args)
+    for index, argument in enumerate(arguments):
+        if argument == '--ros-args':
+            inside = True
+        elif argument == '--':
+            inside = False
+        elif inside and argument in flags and index + 1 < len(arguments):
+            values.append(arguments[index + 1])
+    return values
+
+
+def ros_arguments_problem(ros_args: Sequence[str]) -> str | None:
+    """What rcl would refuse in ``ros_args``, said plainly, or None.
+
+    A ``--params-file`` that is missing or not YAML, a ``-p`` / ``-r`` rule without ``:=``, or a
+    flag without its value (rcl's own errors say "Expected lexeme type (22) not found").
+    """
+    arguments = list(ros_args)
+    rules = {'-p': 'name:=value', '--param': 'name:=value', '-r': 'from:=to', '--remap': 'from:=to'}
+    inside = False
+    for index, argument in enumerate(arguments):
+        if argument == '--ros-args':
+            inside = True
+            continue
+        if argument == '--' or not inside:
+            inside = inside and argument != '--'
+            continue
+        if argument in (*rules, '--params-file') and index + 1 >= len(arguments):
+            return f'{argument} needs a value after it'
+        value = arguments[index + 1] if index + 1 < len(arguments) else ''
+        if argument in rules and ':=' not in value:
+            return f'{argument} {value}: expected {rules[argument]}'
+        if argument == '--params-file':
+            try:
+                load_yaml(value)
+            except ConfigError as error:
+                return f'--params-file: {error}'.replace('config file ', 'parameters file ')
+    return None
+
+
+def rcl_error_text(error: RCLError) -> str:
+    """Rcl's message without the C source locations (``, at /project/src/rcl/...``)."""
+    text = str(error).replace('\n', ' ')
+    text = re.sub(r',? at /\S+:\d+', '', text)
+    return text.removeprefix('failed to initialize rcl: ').strip()
+
+
+def warn_unknown_overrides(node: Node, ros_args: Sequence[str]) -> list[str]:
+    """Warn about ``-p`` overrides of parameters ``node`` did not declare; returns their names.
+
+    rclpy ignores an override nobody declares, so a mistyped gain would silently run with the
+    default: the warning names the closest declared parameter. Rules for another node
+    (``other_node:name:=value``) are not this node's business.
+    """
+    declared = sorted(node._parameters)  # rclpy keeps no public list of the declared names
+    unknown = []
+    for rule in ros_argument_values(ros_args, ('-p', '--param')):
+        name, separator, _ = rule.partition(':=')
+        if not separator:
+            continue
+        target, _, name = name.rpartition(':')
+        if target and target not in (node.get_name(), node.get_fully_qualified_name()):
+            continue
+        if name in declared:
+            continue
+        unknown.append(name)
+        close = difflib.get_close_matches(name, declared, n=1, cutoff=0.6)
+        hint = f'; did you mean {close[0]}?' if close else f'; declared: {", ".join(declared)}'
+        node.get_logger().warning(f'unknown parameter {name!r} (-p {rule}) is ignored{hint}')
+    return unknown

@@ -48,6 +48,7 @@ setup(
             'episode_runner = ebike_abs_tuner.episode_runner_node:main',
             'import_csv = ebike_abs_tuner.import_csv:main',
             'recorder = ebike_abs_tuner.recorder_node:main',
+            'repair_bag = ebike_abs_tuner.repair_bag:main',
             'replay = ebike_abs_tuner.replay:main',
             'simulate = ebike_abs_tuner.simulate:main',
             'tune = ebike_abs_tuner.tune:main',

@@ -10,6 +10,14 @@ The reader returns, per topic, numpy arrays of every numeric field (nested field
 dots, e.g. ``header.stamp.sec``) and the bag's receive timestamps; :func:`read_run_trace` turns an
 episode's bag into the aligned signals of one braking run. Every failure to open or decode a bag
 is raised as :class:`BagError` with a message that names the path.
+
+A bag survives the death of its writer (SIGKILL, power cut of the process) up to the last
+:meth:`BagWriter.flush`, which the recorder calls every second: ``metadata.yaml`` is written when
+the bag is created and rewritten at every flush (marked unfinished in its ``custom_data``,
+:data:`UNFINISHED_KEY`, until :meth:`BagWriter.close` writes the final one), the pending MCAP
+chunk is written out as a complete chunk with its message indexes, and sqlite3 commits. Such a
+bag is refused by :func:`read_bag` with a pointer to ``repair_bag``
+(:mod:`ebike_abs_tuner.repair_bag`), which rebuilds it from every complete chunk.
 """
 
 from __future__ import annotations
@@ -18,6 +26,7 @@ import dataclasses
 import re
 from collections.abc import Collection, Iterator
 from dataclasses import dataclass
+from io import StringIO
 from pathlib import Path
 from types import TracebackType
 from typing import Self
@@ -35,8 +44,10 @@ from rosbags.interfaces import (
     QosTime,
 )
 from rosbags.rosbag2 import StoragePlugin, Writer, WriterError
+from rosbags.rosbag2.metadata import dump_qos_v9
 from rosbags.typesys import Stores, TypesysError, get_types_from_msg, get_typestore
 from rosbags.typesys.store import Typestore
+from ruamel.yaml import YAML
 
 from ebike_abs_tuner.kpis import APPLY, HOLD, RELEASE
 
@@ -48,6 +59,10 @@ STORAGES = {'mcap': StoragePlugin.MCAP, 'sqlite3': StoragePlugin.SQLITE3}
 ROSBAG2_VERSION = 9  # rosbag2 format of ROS 2 Jazzy
 ACTION_PARTS = ('Goal', 'Result', 'Feedback')  # rosidl's RunEpisode_Goal, _Result, _Feedback
 _UNSET = QosTime(0, 0)  # RMW default duration (infinite)
+#: ``custom_data`` key of the metadata.yaml written while recording (absent once closed)
+UNFINISHED_KEY = 'ebike_abs.unfinished'
+UNFINISHED_TEXT = 'recording not closed: metadata of the last flush'
+REPAIR_COMMAND = 'ros2 run ebike_abs_tuner repair_bag'
 
 
 class BagError(Exception):
@@ -199,6 +214,7 @@ class BagWriter:
                 self.path, version=ROSBAG2_VERSION, storage_plugin=STORAGES[storage]
             )
             self._writer.open()
+            self._write_unfinished_metadata()
         except (WriterError, OSError) as err:
             raise BagError(f'{self.path}: cannot create bag: {err}') from None
 
@@ -258,6 +274,7 @@ class BagWriter:
             raise BagError(f'{self.path}: cannot add topic {topic}: {err}') from None
         self._connections[topic] = connection
         self._counts[topic] = 0
+        self._write_unfinished_metadata()
 
     def write_raw(self, topic: str, data: bytes | memoryview, timestamp_ns: int) -> None:
         """Append one CDR-serialised message.
@@ -301,6 +318,49 @@ class BagWriter:
         data = self.typestore.serialize_cdr(message, connection.msgtype)
         self.write_raw(topic, data, timestamp_ns)
 
+    def flush(self) -> None:
+        """Make everything written so far survive a kill of this process (module docstring).
+
+        MCAP: the pending chunk is written as a complete chunk with its message indexes (a few
+        ms for the ~1 MB a second of the ABS graph) and the file is flushed; sqlite3: the open
+        transaction is committed. Then ``metadata.yaml`` is rewritten with the current counts.
+        Not an fsync: the data is in the kernel, safe from a dying process, not from a power cut.
+        """
+        writer = self._open_writer()
+        storage = writer.storage
+        try:
+            if self.storage == 'mcap':
+                if storage.chunk.bio.tell():
+                    storage.close_chunk()
+                storage.bio.flush()
+            else:
+                storage.conn.commit()
+            self._write_unfinished_metadata()
+        except (OSError, ValueError) as err:
+            raise BagError(f'{self.path}: cannot flush bag: {err}') from None
+
+    def _write_unfinished_metadata(self) -> None:
+        """Write metadata.yaml as rosbags' close would now, marked unfinished (atomic replace)."""
+        writer = self._open_writer()
+        write_metadata(
+            writer.path,
+            storage=self.storage,
+            storage_file=writer.storage.path.name,
+            topics=[
+                (
+                    connection.topic,
+                    connection.msgtype,
+                    connection.ext.offered_qos_profiles,
+                    connection.digest,
+                    writer.counts[connection.id],
+                )
+                for connection in writer.connections
+            ],
+            start_ns=writer.min_timestamp if any(writer.counts.values()) else 0,
+            end_ns=writer.max_timestamp,
+            custom_data={**writer.custom_data, UNFINISHED_KEY: UNFINISHED_TEXT},
+        )
+
     def close(self) -> None:
         """Finish the storage file and write metadata.yaml; calling it again does nothing."""
         writer, self._writer = self._writer, None
@@ -328,6 +388,87 @@ class BagWriter:
         if self._writer is None:
             raise BagError(f'{self.path}: bag is closed')
         return self._writer
+
+
+def write_metadata(
+    bag: Path,
+    *,
+    storage: str,
+    storage_file: str,
+    topics: list[tuple[str, str, list[Qos], str, int]],
+    start_ns: int,
+    end_ns: int,
+    custom_data: dict[str, str] | None,
+) -> None:
+    """Write ``bag/metadata.yaml`` (rosbag2 version 9, the fields rosbags' writer writes).
+
+    ``topics``: (name, type, offered QoS, RIHS01 type hash, message count) per connection.
+    Written to a temporary file first and renamed over the old one, so a kill leaves either.
+    """
+    count = sum(topic[4] for topic in topics)
+    duration_ns = max(0, end_ns - start_ns) if count else 0
+    information = {
+        'version': ROSBAG2_VERSION,
+        'storage_identifier': storage,
+        'relative_file_paths': [storage_file],
+        'duration': {'nanoseconds': duration_ns},
+        'starting_time': {'nanoseconds_since_epoch': start_ns if count else 0},
+        'message_count': count,
+        'topics_with_message_count': [
+            {
+                'topic_metadata': {
+                    'name': name,
+                    'type': msgtype,
+                    'serialization_format': 'cdr',
+                    'offered_qos_profiles': dump_qos_v9(qos),
+                    'type_description_hash': digest,
+                },
+                'message_count': messages,
+            }
+            for name, msgtype, qos, digest, messages in topics
+        ],
+        'compression_format': '',
+        'compression_mode': '',
+        'files': [
+            {
+                'path': storage_file,
+                'starting_time': {'nanoseconds_since_epoch': start_ns if count else 0},
+                'duration': {'nanoseconds': duration_ns},
+                'message_count': count,
+            }
+        ],
+        'custom_data': custom_data or None,
+        'ros_distro': 'rosbags',
+    }
+    yaml = YAML(typ='safe')
+    yaml.default_flow_style = False
+    text = StringIO()
+    yaml.dump({'rosbag2_bagfile_information': information}, text)
+    temporary = bag / 'metadata.yaml.tmp'
+    temporary.write_text(text.getvalue(), 'utf8')
+    temporary.replace(bag / 'metadata.yaml')
+
+
+def unfinished_reason(bag: Path) -> str | None:
+    """Why ``bag`` is an unfinished recording (its writer was killed or still runs), or None."""
+    metadata = bag / 'metadata.yaml'
+    if not metadata.is_file():
+        if any(bag.glob('*.mcap')) or any(bag.glob('*.db3')):
+            return 'no metadata.yaml next to its storage file (a recording that was not closed)'
+        return None
+    try:
+        data = YAML(typ='safe').load(metadata.read_text())
+        custom = data['rosbag2_bagfile_information'].get('custom_data') or {}
+    except Exception:  # a damaged metadata.yaml: read_bag reports it
+        return None
+    if UNFINISHED_KEY in custom:
+        return 'the recording was not closed (its recorder was killed, or still runs)'
+    return None
+
+
+def repair_hint(bag: Path) -> str:
+    """The command that rebuilds ``bag``."""
+    return f'`{REPAIR_COMMAND} {bag}` rebuilds it from every complete chunk'
 
 
 @dataclass(frozen=True)
@@ -396,8 +537,11 @@ def read_bag(path: str | Path, topics: Collection[str] | None = None) -> dict[st
     bag = Path(path)
     if not bag.exists():
         raise BagError(f'{bag}: no such bag (path does not exist)')
-    if bag.is_file() and (bag.parent / 'metadata.yaml').is_file():
+    if bag.is_file() and bag.suffix in ('.mcap', '.db3', '.yaml'):
         bag = bag.parent
+    unfinished = unfinished_reason(bag) if bag.is_dir() else None
+    if unfinished is not None:
+        raise BagError(f'{bag}: {unfinished}; {repair_hint(bag)}')
     if not (bag / 'metadata.yaml').is_file():
         raise BagError(f'{bag}: not a rosbag2 directory (no metadata.yaml)')
     try:

@@ -27,10 +27,19 @@ readiness and whenever a matched count changes it publishes its status on ``/dia
 (diagnostic_msgs/DiagnosticArray): bag path, per topic the matched publishers and the messages
 written so far.
 
-Shutdown: ``main`` installs handlers for SIGINT and SIGTERM that only flag the request; the spin
-loop sees it within ``STOP_CHECK_PERIOD_S``, stops taking callbacks and closes the bag in
-``finally``: an interrupted recording is a complete, readable bag with every message received up
-to the signal.
+Shutdown: ``main`` installs handlers for SIGINT, SIGTERM and SIGHUP (a closed terminal) that
+only flag the request; the spin loop sees it within ``STOP_CHECK_PERIOD_S``, stops taking
+callbacks and closes the bag in ``finally``: an interrupted recording is a complete, readable bag
+with every message received up to the signal.
+
+Killed without a chance to close (SIGKILL): every ``FLUSH_PERIOD_S`` (1 s, wall clock) the bag is
+flushed (:meth:`ebike_abs_tuner.bag_io.BagWriter.flush`: the MCAP chunk written out complete,
+sqlite3 committed, ``metadata.yaml`` current), so ``repair_bag`` rebuilds it up to at most the
+last second.
+
+Bad parameters (``topics`` empty or not a list of topic names, ``history_depth`` not an integer
+of at least 1, an unknown ``storage``, an ``output_path`` that exists) stop the node before the
+bag directory is created: one line, exit code 2, nothing left behind.
 """
 
 from __future__ import annotations
@@ -44,8 +53,9 @@ from pathlib import Path
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rcl_interfaces.msg import ParameterDescriptor
+from rcl_interfaces.msg import ParameterDescriptor, ParameterType
 from rclpy.clock import Clock, ClockType
+from rclpy.exceptions import InvalidParameterTypeException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -53,6 +63,13 @@ from rclpy.signals import SignalHandlerOptions
 from rclpy.subscription import Subscription
 from std_msgs.msg import Bool
 
+from ebike_abs_controller.node_params import (
+    EXIT_BAD_PARAMETER,
+    RCLError,
+    rcl_error_text,
+    ros_arguments_problem,
+    warn_unknown_overrides,
+)
 from ebike_abs_tuner.bag_io import STORAGES, BagError, BagWriter, offered_qos
 
 #: The ABS graph's topics (DESIGN.md).
@@ -68,6 +85,7 @@ DEFAULT_TOPICS = (
 )
 GRAPH_POLL_PERIOD_S = 0.1  # wall-clock period of the graph check (steady clock: sim-time proof)
 STATUS_PERIOD_S = 1.0  # wall-clock period of the /diagnostics status
+FLUSH_PERIOD_S = 1.0  # wall-clock period of the bag flush: a SIGKILL loses at most this much
 STOP_CHECK_PERIOD_S = 0.1  # longest wait of one spin before a stop request is seen
 LATCHED_DEPTH = 1
 HISTORY_DEPTH = 5000  # as deep as the plant's reliable streams (plant_node.STREAM_DEPTH)
@@ -97,58 +115,62 @@ class Recorder(Node):
 
     def __init__(self, **kwargs: object) -> None:
         super().__init__('recorder', **kwargs)
-        output_path = self.declare_parameter(
+        output_path = self._declare(
             'output_path',
             '',
-            ParameterDescriptor(
-                description='Bag directory to create (must not exist yet); empty: '
-                'runs/<UTC timestamp>/bag relative to the working directory',
-                read_only=True,
-            ),
-        ).value
-        storage = self.declare_parameter(
+            ParameterType.PARAMETER_STRING,
+            'Bag directory to create (must not exist yet); empty: runs/<UTC timestamp>/bag '
+            'relative to the working directory',
+        )
+        storage = self._declare(
             'storage',
             'mcap',
-            ParameterDescriptor(
-                description=f'rosbag2 storage plugin: {" | ".join(STORAGES)}', read_only=True
-            ),
-        ).value
-        topics = self.declare_parameter(
-            'topics',
-            list(DEFAULT_TOPICS),
-            ParameterDescriptor(description='Topics to record', read_only=True),
-        ).value
-        self._history_depth = self.declare_parameter(
+            ParameterType.PARAMETER_STRING,
+            f'rosbag2 storage plugin: {" | ".join(STORAGES)}',
+        )
+        topics = self._declare(
+            'topics', list(DEFAULT_TOPICS), ParameterType.PARAMETER_STRING_ARRAY, 'Topics to record'
+        )
+        self._history_depth = self._declare(
             'history_depth',
             HISTORY_DEPTH,
-            ParameterDescriptor(
-                description='Subscription queue depth of volatile topics', read_only=True
-            ),
-        ).value
-        canonical = self.declare_parameter(
+            ParameterType.PARAMETER_INTEGER,
+            'Subscription queue depth of volatile topics',
+        )
+        canonical = self._declare(
             'canonical_names',
             True,
-            ParameterDescriptor(
-                description='write topics of the node namespace without it (/ns/a/b as /a/b), '
-                'the namespace into the bag metadata',
-                read_only=True,
-            ),
-        ).value
-        metadata_file = self.declare_parameter(
+            ParameterType.PARAMETER_BOOL,
+            'write topics of the node namespace without it (/ns/a/b as /a/b), the namespace into '
+            'the bag metadata',
+        )
+        metadata_file = self._declare(
             'metadata_file',
             '',
-            ParameterDescriptor(
-                description='JSON object of string pairs for the bag metadata custom_data '
-                "('' = none)",
-                read_only=True,
-            ),
-        ).value
+            ParameterType.PARAMETER_STRING,
+            "JSON object of string pairs for the bag metadata custom_data ('' = none)",
+        )
         if self._history_depth < 1:
-            raise BagError(f'history_depth={self._history_depth} must be >= 1')
+            raise BagError(f'parameter history_depth = {self._history_depth} must be at least 1')
+        if storage not in STORAGES:
+            raise BagError(f'parameter storage = {storage!r} is not one of {sorted(STORAGES)}')
+        if not topics:
+            raise BagError(
+                'parameter topics = [] names no topic: give at least one '
+                '(unset: every topic of the graph)'
+            )
+        self._wanted = []
+        for topic in topics:
+            try:
+                self._wanted.append(self.resolve_topic_name(topic))
+            except RCLError as error:
+                reason = rcl_error_text(error).removeprefix('failed to resolve name: ')
+                raise BagError(
+                    f'parameter topics: {topic!r} is not a valid topic name: {reason}'
+                ) from None
         custom_data = read_metadata_file(metadata_file) if metadata_file else {}
         path = Path(output_path or default_output_path())
         self._writer = BagWriter(path, storage=storage)
-        self._wanted = [self.resolve_topic_name(t) for t in topics]
         namespace = self.get_namespace()
         self._bag_names = {
             topic: bag_topic_name(topic, namespace) if canonical else topic
@@ -178,6 +200,19 @@ class Recorder(Node):
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._graph_timer = self.create_timer(GRAPH_POLL_PERIOD_S, self._poll_graph, clock=steady)
         self._status_timer = self.create_timer(STATUS_PERIOD_S, self.publish_status, clock=steady)
+        self._flush_timer = self.create_timer(FLUSH_PERIOD_S, self.flush, clock=steady)
+
+    def _declare(self, name: str, default: object, kind: int, description: str) -> object:
+        """Declare a read-only parameter; a value of the wrong type is a BagError naming it."""
+        try:
+            return self.declare_parameter(
+                name,
+                default,
+                ParameterDescriptor(description=description, read_only=True, type=kind),
+            ).value
+        except InvalidParameterTypeException as error:
+            reason = str(error).removesuffix(f': {name}')
+            raise BagError(f'parameter {name}: {reason}') from None
 
     @property
     def bag_path(self) -> Path:
@@ -222,6 +257,11 @@ class Recorder(Node):
         array = DiagnosticArray(status=[status])
         array.header.stamp = self.get_clock().now().to_msg()
         self._status_publisher.publish(array)
+
+    def flush(self) -> None:
+        """Make what is written so far survive a SIGKILL (see the module docstring)."""
+        if self._writer.is_open:
+            self._writer.flush()
 
     def close(self) -> None:
         """Finish the bag (idempotent) and log what it holds."""
@@ -377,20 +417,30 @@ class StopRequest:
         self.signal_name = self.signal_name or signal.Signals(signum).name
 
     def install(self) -> None:
-        """Handle SIGINT (Ctrl-C) and SIGTERM (process managers, timeouts)."""
-        signal.signal(signal.SIGINT, self)
-        signal.signal(signal.SIGTERM, self)
+        """Handle SIGINT (Ctrl-C), SIGTERM (process managers, timeouts), SIGHUP (a closed tty)."""
+        for signum in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+            signal.signal(signum, self)
 
 
 def main(args: list[str] | None = None) -> int:
-    """Run the recorder until SIGINT/SIGTERM, then close the bag (ros2/demos Jazzy pattern)."""
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    """Run the recorder until SIGINT/SIGTERM/SIGHUP, then close the bag (ros2/demos pattern)."""
+    ros_args = list(sys.argv[1:] if args is None else args)
+    problem = ros_arguments_problem(ros_args)
+    if problem is not None:
+        print(f'recorder: error: {problem}', file=sys.stderr)
+        return EXIT_BAD_PARAMETER
     stop = StopRequest()
     stop.install()
+    try:
+        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    except RCLError as error:
+        print(f'recorder: error: {rcl_error_text(error)}', file=sys.stderr)
+        return EXIT_BAD_PARAMETER
     recorder = None
     exit_code = 0
     try:
         recorder = Recorder()
+        warn_unknown_overrides(recorder, ros_args)
         executor = SingleThreadedExecutor()
         executor.add_node(recorder)
         while stop.signal_name is None:
@@ -399,8 +449,8 @@ def main(args: list[str] | None = None) -> int:
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except BagError as err:
-        print(f'recorder: {err}', file=sys.stderr)
-        exit_code = 2
+        print(f'recorder: error: {err}', file=sys.stderr)
+        exit_code = EXIT_BAD_PARAMETER
     finally:
         if recorder is not None:
             recorder.close()

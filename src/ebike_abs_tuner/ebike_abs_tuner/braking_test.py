@@ -27,12 +27,17 @@ Outputs under ``<runs-dir>/<name>/`` (``<name>`` defaults to the UTC time):
 
 The tables are printed at the end. Exit code 0 when every run succeeded, 1 when a run failed (the
 others are still analysed), 2 on bad arguments or configuration (one line on stderr), 130 when
-interrupted.
+interrupted (Ctrl-C, SIGTERM or SIGHUP: every episode stops its processes first; a braking_test
+killed with SIGKILL takes them along, see :func:`ebike_abs_tuner.graph_episode.die_with_parent`).
+The configuration is checked before anything starts: every distinct node of the matrix is built
+once with ``--check-config`` (the same parameters and config files as in its episodes), and the
+first refusal is the one line of exit code 2.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -61,6 +66,7 @@ from ebike_abs_tuner.graph_episode import (
     EpisodeRequest,
     EpisodeResult,
     GraphEpisodeError,
+    check_configuration,
     run_graph_episode,
 )
 from ebike_abs_tuner.plots import plot_comparison, plot_run
@@ -79,6 +85,7 @@ MAX_JOBS = 16
 EXIT_RUN_FAILED = 1
 EXIT_BAD_INPUT = 2
 EXIT_INTERRUPTED = 130
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGHUP)
 MODE_TITLES = {'abs': 'ABS on (CBM)', 'off': 'ABS off', 'oracle': 'oracle reference'}
 # labels of the analysis: report.parse_run_label reads surface and ABS mode from them
 MODE_LABELS = {'abs': 'abs_on', 'off': 'abs_off', 'oracle': 'oracle'}
@@ -647,8 +654,9 @@ def main(argv: list[str] | None = None) -> int:
         if output.exists():
             raise ConfigError(f'{output} exists already: choose another --name')
         matrix = load_matrix(args, output)
+        check_configuration(_config_check_requests(matrix))
         output.mkdir(parents=True)
-    except (ConfigError, OSError) as error:
+    except (ConfigError, GraphEpisodeError, OSError) as error:
         print(f'{PROG}: error: {error}', file=sys.stderr)
         return EXIT_BAD_INPUT
     print(
@@ -656,7 +664,8 @@ def main(argv: list[str] | None = None) -> int:
         flush=True,
     )
     stop = threading.Event()
-    previous = signal.signal(signal.SIGTERM, _raise_interrupt)
+    # SIGTERM, and SIGHUP of a closed terminal or a dropped ssh session, unwind like Ctrl-C
+    previous = {sig: signal.signal(sig, _raise_interrupt) for sig in STOP_SIGNALS}
     started = time.monotonic()
     try:
         outcomes = run_matrix(matrix, args.jobs, stop)
@@ -664,7 +673,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f'{PROG}: interrupted; every episode process was stopped', file=sys.stderr)
         return EXIT_INTERRUPTED
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     wall_s = time.monotonic() - started
     try:
         summary, tables = analyse(matrix, outcomes, output)
@@ -684,8 +694,17 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+def _config_check_requests(matrix: Matrix) -> list[EpisodeRequest]:
+    """One episode per mode (the nodes differ by mode; by surface only in a checked name)."""
+    runs = {run.mode: run for run in reversed(matrix.runs)}
+    return [
+        dataclasses.replace(run.request(matrix.window_s), bag_path=None, log_dir=None)
+        for run in runs.values()
+    ]
+
+
 def _raise_interrupt(signum: int, frame: object) -> None:
-    """SIGTERM handler: unwind like Ctrl-C, so every episode stops its processes."""
+    """SIGTERM / SIGHUP handler: unwind like Ctrl-C, so every episode stops its processes."""
     raise KeyboardInterrupt
 
 

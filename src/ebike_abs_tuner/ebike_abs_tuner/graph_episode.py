@@ -23,7 +23,15 @@ plant's ``~/start`` service is there; it then starts the episode, follows ``plan
 ``abs/valve_command`` to collect the trace, and reports progress through a callback. When the
 plant reports ``finished`` (and, when recording, the recorder's status shows it has written every
 state), the processes are stopped (SIGINT, then SIGTERM and SIGKILL after timeouts; always, also
-on errors) and the KPIs are computed with :func:`ebike_abs_tuner.kpis.compute_kpis`.
+on errors) and the KPIs are computed with :func:`ebike_abs_tuner.kpis.compute_kpis`. The recorder
+is never killed while it is closing its bag: after its SIGINT it gets as long as it keeps using
+CPU (up to :data:`RECORDER_CLOSE_LIMIT_S`); only one that stalls for
+:data:`RECORDER_STALL_S` is killed (its bag then holds everything up to its last flush, a second
+before, and ``repair_bag`` rebuilds it).
+
+Process death: every node process gets ``PR_SET_PDEATHSIG`` = SIGTERM (:func:`die_with_parent`):
+if the process that started it dies in any way, SIGKILL included, the kernel sends it SIGTERM, so
+no node outlives its episode (the recorder closes its bag on that SIGTERM).
 
 The observer subscribes ``plant/state`` with the reliability the plant offers. Best effort
 (DESIGN.md's sensor-data QoS), a subscriber that falls far behind (CPU starvation) loses states:
@@ -37,6 +45,7 @@ not connect, or the overall wall-clock timeout. Nothing here waits without a bou
 
 from __future__ import annotations
 
+import ctypes
 import dataclasses
 import itertools
 import json
@@ -64,7 +73,7 @@ from std_srvs.srv import Trigger
 
 from ebike_abs_controller.config import ConfigError, config_path
 from ebike_abs_controller.controller import load_ros_parameters
-from ebike_abs_controller.node_params import STREAM_DEPTH
+from ebike_abs_controller.node_params import CHECK_CONFIG_FLAG, STREAM_DEPTH
 from ebike_abs_msgs.msg import PlantState, ValveCommand
 from ebike_abs_plant.road_surface import format_mu_jumps
 from ebike_abs_plant.scenario import Scenario
@@ -127,7 +136,9 @@ OUTPUT_TAIL_LINES = 15
 SIGINT_TIMEOUT_S = 3.0  # per group of processes, then SIGTERM
 SIGTERM_TIMEOUT_S = 2.0  # then SIGKILL
 RECORDER_DRAIN_TIMEOUT_S = 10.0  # after the finished state: for the recorder to write the rest
-RECORDER_CLOSE_TIMEOUT_S = 15.0  # the recorder closes its bag on SIGINT
+RECORDER_STALL_S = 10.0  # a closing recorder without CPU progress for this long is hung
+RECORDER_CLOSE_LIMIT_S = 300.0  # the longest a recorder that keeps working may take to close
+PR_SET_PDEATHSIG = 1  # prctl(2) option, <linux/prctl.h>
 POLL_PERIOD_S = 0.1  # wall-clock period of process checks while spinning
 SPIN_STEP_S = 0.05
 FEEDBACK_PERIOD_S = 0.1  # at most this often (wall clock), plus the final state
@@ -551,28 +562,111 @@ def state_subscribers(request: EpisodeRequest) -> int:
     return count
 
 
+def node_command(launch: NodeLaunch, namespace: str, *, check_only: bool = False) -> list[str]:
+    """The command line of ``launch`` in ``namespace`` (``--check-config``: only check it)."""
+    command = [str(resolve_executable(launch.package, launch.executable))]
+    if check_only:
+        command.append(CHECK_CONFIG_FLAG)
+    command.append('--ros-args')
+    if launch.params_file is not None:
+        command += ['--params-file', str(launch.params_file)]
+    command += [
+        '-p', 'use_sim_time:=true',
+        '-r', f'__ns:={namespace}',
+        '-r', f'/clock:={namespace}/{CLOCK_TOPIC}',
+        '-r', f'/diagnostics:={namespace}/{DIAGNOSTICS_TOPIC}',
+    ]  # fmt: skip
+    for name, value in launch.parameters.items():
+        command += ['-p', parameter_argument(name, value)]
+    return command
+
+
+def node_environment(log_dir: Path) -> dict[str, str]:
+    """Environment of a node process: loopback discovery unless chosen, plain logs in log_dir."""
+    environment = dict(os.environ)
+    environment.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    environment['RCUTILS_COLORIZED_OUTPUT'] = '0'
+    environment['ROS_LOG_DIR'] = str(log_dir / 'ros')
+    return environment
+
+
+def check_configuration(requests: list[EpisodeRequest], timeout_s: float = 120.0) -> None:
+    """Build each node executable of ``requests`` once, in check-only mode, before any episode.
+
+    Each node process is started with ``--check-config`` (:func:`node_params.run_node`): it
+    reads its parameters file, its overrides and the config files behind them exactly as in an
+    episode, then exits. The recorder is not checked (its parameters are this module's).
+
+    Raises
+    ------
+    ConfigError
+        A node refused its configuration: ``<executable>: <its one-line reason>``.
+    GraphEpisodeError
+        An executable is missing, or the check did not end within ``timeout_s``.
+    """
+    launches: dict[tuple[str, str], NodeLaunch] = {}
+    for request in requests:
+        for launch in episode_launches(request, expected_state_subscribers=1):
+            if launch.executable != 'recorder':
+                launches.setdefault((launch.package, launch.executable), launch)
+    namespace = unique_namespace('ebike_config_check')
+    with tempfile.TemporaryDirectory(prefix='ebike_config_check_') as log_dir:
+        checks = [
+            (
+                launch,
+                subprocess.Popen(
+                    node_command(launch, namespace, check_only=True),
+                    stdin=subprocess.DEVNULL,
+                    stdout=subprocess.PIPE,
+                    stderr=subprocess.STDOUT,
+                    env=node_environment(Path(log_dir)),
+                    preexec_fn=die_with_parent(),
+                ),
+            )
+            for launch in launches.values()
+        ]
+        deadline_s = time.monotonic() + timeout_s
+        failures: dict[str, list[str]] = {}  # reason -> executables
+        try:
+            for launch, process in checks:
+                try:
+                    output, _ = process.communicate(timeout=max(0.0, deadline_s - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    raise GraphEpisodeError(
+                        f'checking the configuration of {launch.executable} took over '
+                        f'{timeout_s:g} s'
+                    ) from None
+                if process.returncode != 0:
+                    failures.setdefault(_refusal(output), []).append(launch.executable)
+        finally:
+            for _, process in checks:
+                if process.poll() is None:
+                    process.kill()
+                    process.wait()
+    if failures:
+        raise ConfigError(
+            '; '.join(f'{", ".join(nodes)}: {reason}' for reason, nodes in failures.items())
+        )
+
+
+def _refusal(output: bytes) -> str:
+    """The reason line of a node that refused to start (``cannot start: ...``)."""
+    lines = output.decode(errors='replace').strip().splitlines()
+    for line in lines:
+        if 'cannot start: ' in line:
+            return line.split('cannot start: ', 1)[1]
+    return lines[-1] if lines else 'exited without output'
+
+
 class _NodeProcess:
     """A running node process with its output in ``<log_dir>/<node>.log``."""
 
     def __init__(self, launch: NodeLaunch, namespace: str, log_dir: Path) -> None:
         self.launch = launch
         self.log_path = log_dir / f'{launch.node_name}.log'
-        command = [str(resolve_executable(launch.package, launch.executable)), '--ros-args']
-        if launch.params_file is not None:
-            command += ['--params-file', str(launch.params_file)]
-        command += [
-            '-p', 'use_sim_time:=true',
-            '-r', f'__ns:={namespace}',
-            '-r', f'/clock:={namespace}/{CLOCK_TOPIC}',
-            '-r', f'/diagnostics:={namespace}/{DIAGNOSTICS_TOPIC}',
-        ]  # fmt: skip
-        for name, value in launch.parameters.items():
-            command += ['-p', parameter_argument(name, value)]
+        command = node_command(launch, namespace)
         self.command = command
-        environment = dict(os.environ)
-        environment.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
-        environment['RCUTILS_COLORIZED_OUTPUT'] = '0'
-        environment['ROS_LOG_DIR'] = str(log_dir / 'ros')
+        environment = node_environment(log_dir)
         with self.log_path.open('wb') as output:
             # a session of its own: a Ctrl-C of the terminal reaches the caller only, which then
             # stops the processes in order (the recorder last, closing its bag)
@@ -583,6 +677,7 @@ class _NodeProcess:
                 stderr=subprocess.STDOUT,
                 env=environment,
                 start_new_session=True,
+                preexec_fn=die_with_parent(),
             )
 
     @property
@@ -610,6 +705,64 @@ class _NodeProcess:
             f'{self.poll()} {what}; last lines of its output ({self.log_path}):\n'
             f'{self.output_tail()}'
         )
+
+
+def die_with_parent() -> Callable[[], None]:
+    """A ``preexec_fn`` that makes the child get SIGTERM when this process dies (Linux).
+
+    ``prctl(PR_SET_PDEATHSIG, SIGTERM)`` in the child, then a check that the parent did not die
+    before it (the child then exits at once). The death signal comes when the *thread* that
+    started the child ends: episodes start their processes from the thread that waits for them.
+    libc is looked up here, in the parent, so the child only makes the call.
+    """
+    prctl = ctypes.CDLL(None, use_errno=True).prctl
+    parent_pid = os.getpid()
+
+    def preexec() -> None:
+        prctl(PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
+        if os.getppid() != parent_pid:
+            os._exit(1)
+
+    return preexec
+
+
+def cpu_time_s(pid: int) -> float | None:
+    """CPU time (user + system) used by process ``pid`` so far, s; None when it is gone."""
+    try:
+        fields = Path(f'/proc/{pid}/stat').read_text().rsplit(')', 1)[1].split()
+    except (OSError, IndexError):
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')
+
+
+def _stop_recorder(processes: list[_NodeProcess]) -> None:
+    """SIGINT the recorder and wait while it closes its bag; kill it only if it stalls.
+
+    Waits as long as the process keeps using CPU (closing a bag is writing), up to
+    :data:`RECORDER_CLOSE_LIMIT_S`; a recorder without progress for :data:`RECORDER_STALL_S` is
+    hung and gets SIGKILL (its bag then ends at its last flush: ``repair_bag``).
+    """
+    for process in processes:
+        if process.poll() is not None:
+            continue
+        try:
+            process.popen.send_signal(signal.SIGINT)
+        except ProcessLookupError:
+            continue
+        started_s = progress_s = time.monotonic()
+        used_s = cpu_time_s(process.popen.pid)
+        while process.poll() is None:
+            try:
+                process.popen.wait(timeout=POLL_PERIOD_S * 5)
+                break
+            except subprocess.TimeoutExpired:
+                pass
+            now_s, now_used_s = time.monotonic(), cpu_time_s(process.popen.pid)
+            if now_used_s is not None and used_s is not None and now_used_s > used_s:
+                progress_s, used_s = now_s, now_used_s
+            if now_s - progress_s > RECORDER_STALL_S or now_s - started_s > RECORDER_CLOSE_LIMIT_S:
+                process.popen.kill()
+                process.popen.wait()
 
 
 def _stop_processes(processes: list[_NodeProcess], sigint_timeout_s: float) -> None:
@@ -890,7 +1043,7 @@ def run_graph_episode(
     finally:
         try:
             _stop_processes(processes[:4], SIGINT_TIMEOUT_S)
-            _stop_processes(processes[4:], RECORDER_CLOSE_TIMEOUT_S)
+            _stop_recorder(processes[4:])
         finally:
             observer.close()
             if own_log_dir and not failed:

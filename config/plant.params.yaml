@@ -12,6 +12,7 @@
     autostart: true                 # false: wait for the ~/start service (std_srvs/Trigger)
     wait_for_subscribers: 1         # plant/state subscriptions to wait for before step 0
     exit_on_finish: false           # shut down once the episode has finished
+    start_timeout_s: 300.0          # wall-clock wait without an episode (no ~/start) before exit 1
     # QoS of plant/state: true, in lockstep mode: RELIABLE keep-last 5000 (a recorder, adapting to
     # the offered QoS, writes every state; best-effort subscribers still match); false, and always
     # in realtime mode: DESIGN.md's sensor-data QoS (best effort, keep-last 5)

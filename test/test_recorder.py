@@ -171,12 +171,24 @@ def test_signal_mid_run_leaves_a_readable_bag_with_everything_received(
     assert len(topics['/clock']) >= 20
 
 
-def test_bad_storage_is_one_clear_line_and_exit_code_2(tmp_path):
-    with recorder_process(f'output_path:={tmp_path / "bag"}', 'storage:=zip') as process:
+@pytest.mark.parametrize(
+    ('parameter', 'message'),
+    [
+        ('storage:=zip', "parameter storage = 'zip' is not one of ['mcap', 'sqlite3']"),
+        ('topics:=[]', 'parameter topics = [] names no topic'),
+        ('topics:=[/ok, bad..name]', "parameter topics: 'bad..name' is not a valid topic name"),
+        ('history_depth:=deep', "parameter history_depth: Trying to set parameter 'history_depth'"),
+        ('history_depth:=0', 'parameter history_depth = 0 must be at least 1'),
+    ],
+)
+def test_bad_parameter_is_one_clear_line_exit_code_2_and_no_bag(tmp_path, parameter, message):
+    bag = tmp_path / 'bag'
+    with recorder_process(f'output_path:={bag}', parameter) as process:
         output, _ = process.communicate(timeout=START_TIMEOUT_S)
     assert process.returncode == 2, output
-    assert "storage 'zip' is not one of ['mcap', 'sqlite3']" in output
-    assert 'Traceback' not in output
+    assert output.strip().splitlines() == [f'recorder: error: {message}'] or message in output
+    assert output.count('\n') == 1 and 'Traceback' not in output, output
+    assert not bag.exists()  # no stub directory: the same path works once the value is fixed
 
 
 def test_existing_output_path_is_refused(tmp_path):

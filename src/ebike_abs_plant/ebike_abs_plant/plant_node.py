@@ -11,7 +11,9 @@ Topics (names relative to the node's namespace, except ``/clock``)
 * subscribes ``abs/valve_state`` (ebike_abs_msgs/ValveState, reliable depth 10) and
   ``brake/lever_pressure`` (std_msgs/Float64 [bar], reliable transient-local depth 1): the latest
   value received replaces the lever target (as does a later change of ``lever_pressure_bar``);
-* serves ``~/start`` (std_srvs/Trigger): starts an episode when none is running.
+* serves ``~/start`` (std_srvs/Trigger): starts an episode when none is running. A plant never
+  waits forever: without an episode (no ``~/start``, or its subscribers missing) for
+  ``start_timeout_s`` of wall-clock time it logs an ERROR and exits with code 1.
 
 Lock-step mode (``mode: lockstep``, deterministic, the default). Period ``k`` has the simulated time
 ``t_k = k T + time_offset_s`` with ``T = control_period_s`` of ``config/simulation.yaml``:
@@ -116,6 +118,8 @@ REALTIME = 'realtime'
 MODES = (LOCKSTEP, REALTIME)
 FINISHED_REPEATS = 3  # the final state is sent this often (best-effort subscribers may lose it)
 EXIT_LOCKSTEP_TIMEOUT = 1
+EXIT_START_TIMEOUT = 1
+START_CHECK_PERIOD_S = 0.5  # wall-clock period of the start-timeout check
 SUBSCRIBER_POLL_S = 0.02  # wall-clock poll period while waiting for subscribers
 WAIT_LOG_PERIOD_S = 5.0
 
@@ -169,6 +173,14 @@ RUN_SPECS = (
     ),
     ParameterSpec('exit_on_finish', False, 'shut the node down when the episode has finished'),
     ParameterSpec(
+        'start_timeout_s',
+        300.0,
+        'wall-clock time the plant waits without an episode (for ~/start, or for its '
+        'subscribers) before it gives up (ERROR, exit code 1): no plant waits forever, s',
+        1.0,
+        86400.0,
+    ),
+    ParameterSpec(
         'reliable_streams',
         True,
         f'lock-step mode: publish plant/state reliable (keep-last {STREAM_DEPTH}) so that a '
@@ -207,6 +219,7 @@ class PlantSettings:
     autostart: bool
     wait_for_subscribers: int
     exit_on_finish: bool
+    start_timeout_s: float
     reliable_streams: bool
     time_offset_s: float
 
@@ -462,6 +475,8 @@ class PlantNode(Node):
         self.create_service(Trigger, '~/start', self._on_start)
         self.add_on_set_parameters_callback(self._check_parameters)
         self.add_post_set_parameters_callback(self._apply_parameters)
+        self._idle_since_s = time.monotonic()
+        self.create_timer(START_CHECK_PERIOD_S, self._check_start_timeout, clock=self._steady)
         if self._settings.autostart:
             self._request_episode()
 
@@ -692,9 +707,29 @@ class PlantNode(Node):
             f'{self._retransmit_count} retransmit(s)'
         )
 
+    def _check_start_timeout(self) -> None:
+        """Give up after ``start_timeout_s`` without an episode (never wait forever)."""
+        if self._phase not in (Phase.IDLE, Phase.WAITING):
+            return
+        waited_s = time.monotonic() - self._idle_since_s
+        timeout_s = self._settings.start_timeout_s
+        if waited_s < timeout_s:
+            return
+        waiting_for = (
+            'a ~/start request' if self._phase == Phase.IDLE else 'its plant/state subscribers'
+        )
+        self.get_logger().error(
+            f'no episode for {waited_s:.1f} s (start_timeout_s {timeout_s:g}): waited for '
+            f'{waiting_for}; exiting'
+        )
+        self._phase = Phase.FAILED
+        self.exit_code = EXIT_START_TIMEOUT
+        self.context.try_shutdown()
+
     def _end_episode(self) -> None:
         self._watchdog_timer = self._drop_timer(self._watchdog_timer)
         self._phase = Phase.IDLE
+        self._idle_since_s = time.monotonic()
         if self._settings.exit_on_finish:
             self.exit_code = 0
             self.context.try_shutdown()

@@ -139,6 +139,7 @@ RECORDER_DRAIN_TIMEOUT_S = 10.0  # after the finished state: for the recorder to
 RECORDER_STALL_S = 10.0  # a closing recorder without CPU progress for this long is hung
 RECORDER_CLOSE_LIMIT_S = 300.0  # the longest a recorder that keeps working may take to close
 PR_SET_PDEATHSIG = 1  # prctl(2) option, <linux/prctl.h>
+START_TIMEOUT_MARGIN_S = 60.0  # the plant waits for ~/start this much beyond the start-up bound
 POLL_PERIOD_S = 0.1  # wall-clock period of process checks while spinning
 SPIN_STEP_S = 0.05
 FEEDBACK_PERIOD_S = 0.1  # at most this often (wall clock), plus the final state
@@ -456,6 +457,8 @@ def episode_launches(
             'autostart': False,
             'wait_for_subscribers': expected_state_subscribers,
             'exit_on_finish': False,  # stopped here once its last states are received
+            # the observer calls ~/start once the graph connected (within startup_timeout_s)
+            'start_timeout_s': float(request.startup_timeout_s + START_TIMEOUT_MARGIN_S),
         },
         config_path(PLANT_PACKAGE, 'plant.params.yaml'),
         subscribes=(VALVE_TOPIC,),

@@ -279,20 +279,22 @@ def repair(bag: Path, output: Path | None = None) -> tuple[Path, Recovered, dict
     recovered = read_damaged_mcap(path) if kind == 'mcap' else read_damaged_sqlite(path)
     if not recovered.topics:
         raise BagError(f'{bag}: no complete chunk with a topic in {path.name}: nothing to recover')
-    target = Path(output) if output is not None else bag.with_name(bag.name + '.repairing')
-    if target.exists():
-        raise BagError(f'{target} exists already: choose another --output')
+    # in place: written as <bag>.repairing/<bag name> (its storage file named as the bag's)
+    work = bag.with_name(bag.name + '.repairing')
+    target = Path(output) if output is not None else work / bag.name
+    damaged = bag.with_name(bag.name + DAMAGED_SUFFIX)
+    for taken in (target, damaged) if output is None else (target,):
+        if taken.exists():
+            raise BagError(f'{taken} exists already: move it away first')
     try:
         counts = write_repaired(recovered, bag, target)
     except (WriterError, OSError) as error:
         raise BagError(f'{target}: cannot write the repaired bag: {error}') from None
     if output is not None:
         return target, recovered, counts
-    damaged = bag.with_name(bag.name + DAMAGED_SUFFIX)
-    if damaged.exists():
-        raise BagError(f'{damaged} exists already: move it away, the repaired bag is {target}')
     bag.rename(damaged)
     target.rename(bag)
+    work.rmdir()
     return bag, recovered, counts
 
 

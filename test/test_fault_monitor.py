@@ -106,7 +106,9 @@ def test_a_sample_stamped_far_in_the_future_is_rejected_and_the_next_one_accepte
     feed(mon, 0, 10)
     assert not mon.check_sample(1000.010, 20.0, True, 0.010)
     assert mon.fault_code == FAULT_OUT_OF_ORDER
-    assert 'received 0.001000 s after it (a stamp may lead by at most 0.1 s)' in mon.fault_text
+    assert f'received 0.001000 s after it (a stamp may lead by at most {MAX_STAMP_LEAD_S:g} s)' in (
+        mon.fault_text
+    )
     assert feed(mon, 11, 2) == [True, True]  # the correct stamps go on
     assert not mon.faulted and mon.rejected_count == 1
 
@@ -115,12 +117,12 @@ def test_the_forward_bound_follows_the_receipt_time():
     mon = monitor()
     feed(mon, 0, 10)  # newest accepted at 9 ms, received at 9 ms
     lead_limit_s = 0.009 + MAX_STAMP_LEAD_S
-    assert not mon.check_sample(lead_limit_s + 0.001, 20.0, True, 0.009)  # 0.101 s early
-    assert mon.check_sample(lead_limit_s - 0.001, 20.0, True, 0.009)  # 0.099 s early: jitter
-    # a dropout of 2 s: stamps and receipts advance together, accepted whatever its length
-    assert mon.check_sample(2.5, 20.0, True, 2.5)
+    assert not mon.check_sample(lead_limit_s + 0.001, 20.0, True, 0.009)  # just beyond
+    assert mon.check_sample(lead_limit_s - 0.001, 20.0, True, 0.009)  # just within: jitter
+    # a dropout of 2.5 s: stamps and receipts advance together, accepted whatever its length
+    assert mon.check_sample(3.5, 20.0, True, 3.5)
     # a burst queued on the way: 50 samples received at the same instant, 1 ms apart
-    assert all(mon.check_sample(2.5 + k * PERIOD_S, 20.0, True, 2.6) for k in range(1, 51))
+    assert all(mon.check_sample(3.5 + k * PERIOD_S, 20.0, True, 3.6) for k in range(1, 51))
     assert mon.rejected_count == 1
 
 

@@ -14,8 +14,8 @@ their wheel-speed signal is implausible. Faults (codes = ``ebike_abs_msgs/AbsSta
     message, or a restarted sender);
   - stamped too far ahead (a corrupt stamp, e.g. 1000 s in the future): the stamp may advance
     over the newest accepted one by at most the receipt time that passed since that sample plus
-    :data:`MAX_STAMP_LEAD_S` (0.1 s: a sample may be late by up to that, never early). A
-    dropout of any length stays accepted, since its stamps and its receipts advance together.
+    :data:`MAX_STAMP_LEAD_S` (1 s). A dropout of any length stays accepted, since its stamps
+    and its receipts advance together.
 
   Such a sample is rejected and counted. A sender whose time base really changed (restarted at
   0, or its clock set) is adopted once ``fault_recovery_samples`` consecutive rejected samples
@@ -51,9 +51,11 @@ FAULT_NAMES = ('NONE', 'SENSOR_TIMEOUT', 'INVALID_SAMPLE', 'OUT_OF_ORDER')
 _TIME_EPS_S = 1e-9
 #: How much later than the receipt times suggest a stamp may be, s (module docstring): the
 #: stamp of a sample may lead the newest accepted stamp by the receipt time passed since that
-#: sample plus this. 0.1 s covers delivery jitter (a sample stuck 0.1 s in a queue arrives with
-#: the same stamp gap but a shorter receipt gap) and rejects any corrupt stamp beyond it.
-MAX_STAMP_LEAD_S = 0.1
+#: sample plus this. 1 s covers delivery jitter and queueing (a sample stuck in a queue arrives
+#: with the same stamp gap but a shorter receipt gap) and a sender whose clock runs ahead of
+#: the node's for a while (simulated time read from /clock a little late); a corrupt stamp
+#: (e.g. 1000 s ahead) is far beyond it.
+MAX_STAMP_LEAD_S = 1.0
 
 
 @dataclass(frozen=True)

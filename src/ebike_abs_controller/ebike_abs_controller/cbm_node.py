@@ -316,6 +316,22 @@ class AbsControllerNode(Node):
         self._watchdog = self.create_timer(self._watchdog_period_s(), self._check_timeout)
         self.add_on_set_parameters_callback(self._check_parameters)
         self.add_post_set_parameters_callback(self._apply_parameters)
+        self._warm_up_fault_path()
+
+    def _warm_up_fault_path(self) -> None:
+        """Pay the first-time costs of the fault path now, not on the first fault.
+
+        rclpy's logger finds its caller with ``inspect`` (source lines, every loaded module) and
+        costs 0.2-0.4 s on its first call in a process; the first status and diagnostics build
+        their messages. On the first fault that blocked the sample callback long enough for
+        6-12 samples (or hundreds on a loaded machine) to be dropped from the sensor-data queue
+        (depth 5), unanswered (issue 14 item 3). Logging the start-up line and publishing the
+        first status here moves that to start-up.
+        """
+        self.get_logger().info(
+            f'ready: {self._controller.params.kind} controller, waiting for samples'
+        )
+        self._publish_status()
 
     # --- parameters -------------------------------------------------------------------------
 

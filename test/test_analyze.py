@@ -336,3 +336,11 @@ def test_three_runs_in_one_table_and_overlay_aligned_at_brake_onset(tmp_path, ty
     assert runs['ride']['valve_command_source'] == 'none recorded'
     assert (output / 'overlay.png').stat().st_size > 10_000
     assert '![overlay](overlay.png)' in (output / 'report.md').read_text()
+
+
+def test_a_stop_speed_above_the_initial_speed_is_refused(tmp_path, typestore, capsys):
+    bag = write_episode(tmp_path / 'dry_abs_off' / 'bag', typestore, decel_mps2=6.0)
+    assert main([str(bag), '--stop-speed-kmh', '40']) == 2  # starts at 25 km/h
+    error = capsys.readouterr().err
+    assert '--stop-speed-kmh 40 is not below the initial speed of dry_abs_off (25.0 km/h)' in error
+    assert error.count('\n') == 1

@@ -12,7 +12,13 @@ from pathlib import Path
 
 import numpy as np
 
-from ebike_abs_controller.config import bounded, config_path, from_mapping, load_yaml
+from ebike_abs_controller.config import (
+    ConfigError,
+    bounded,
+    config_path,
+    from_mapping,
+    load_yaml,
+)
 
 PACKAGE = 'ebike_abs_controller'
 
@@ -37,6 +43,16 @@ class VehicleParams:
     pitch_inertia_kgm2: float = bounded(0.0, strict_min=True)
     rear_wheel_inertia_kgm2: float = bounded(0.0, strict_min=True)
     rear_bearing_torque_nm: float = bounded(0.0)
+
+    def __post_init__(self) -> None:
+        # the front quarter car's masses (eqs. 2.5-2.6) are parts of the bike's total mass
+        front_masses_kg = self.sprung_mass_kg + self.unsprung_mass_kg
+        if isinstance(front_masses_kg, (int, float)) and front_masses_kg > self.total_mass_kg:
+            raise ConfigError(
+                f'sprung_mass_kg {self.sprung_mass_kg!r} + unsprung_mass_kg '
+                f'{self.unsprung_mass_kg!r} exceed total_mass_kg {self.total_mass_kg!r}: the '
+                'front quarter-car masses are part of the total'
+            )
 
 
 @dataclass(frozen=True)

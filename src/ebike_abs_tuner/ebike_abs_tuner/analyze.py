@@ -191,6 +191,12 @@ def analyze(args: argparse.Namespace) -> dict[str, object]:
     thesis_m = load_thesis_table()
     output = args.output if args.output is not None else args.bags[0].resolve().parent
     traces = _unique_labels([read_trace(bag) for bag in args.bags])
+    for trace in traces:
+        if not trace.speed_mps[0] > stop_speed_mps:
+            raise ConfigError(
+                f'--stop-speed-kmh {args.stop_speed_kmh:g} is not below the initial speed of '
+                f'{trace.label} ({trace.speed_mps[0] * KMH_PER_MPS:.1f} km/h): no stop to measure'
+            )
     oracle_adhesion = None
     if args.oracle is not None:
         oracle = run_kpis(

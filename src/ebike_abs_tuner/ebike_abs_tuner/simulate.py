@@ -83,6 +83,14 @@ def run(args: argparse.Namespace) -> dict[str, object]:
         **{key: value for key, value in gains.items() if value is not None},
     )
     kind = args.controller if args.abs == 'on' else 'none'
+    given = [
+        flag
+        for flag, value in (('--k1', args.k1), ('--k2', args.k2), ('--k3', args.k3))
+        if value is not None
+    ]
+    if given and kind != 'cbm':
+        what = 'ABS off (--abs off)' if kind == 'none' else f'--controller {kind}'
+        raise ConfigError(f'{" ".join(given)}: CBM gains, unused with {what}; drop them')
     controller = settings.controller_params(kind)
     if args.window_s < 0.0:
         raise ConfigError(f'--window-s must be >= 0, got {args.window_s}')

@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import signal
 import sys
 import time
 from collections.abc import Callable
@@ -40,6 +41,29 @@ from ebike_abs_tuner.tuning import (
 GAIN_TABLE_FILE = 'cbm_gains.yaml'
 HISTORY_FILE = 'ga_history.json'
 SUMMARY_FILE = 'summary.json'
+MAX_POPULATION = 10_000  # 200 times the thesis's 50: ~10 s per generation on 2 cores
+MAX_GENERATIONS = 10_000
+EXIT_INTERRUPTED = 130
+
+
+class TuningInterruptedError(Exception):
+    """Ctrl-C (or SIGTERM) during the GA; the surfaces tuned so far were written."""
+
+
+def _count(flag: str, maximum: int) -> Callable[[str], int]:
+    """Argparse type: a whole number within 1..maximum (a typo such as 1e8 is refused)."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f'{text!r} is not a whole number') from None
+        if not 1 <= value <= maximum:
+            raise argparse.ArgumentTypeError(f'{value} is not within 1-{maximum}')
+        return value
+
+    parse.__name__ = flag
+    return parse
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -51,9 +75,24 @@ def build_parser() -> argparse.ArgumentParser:
         '--surfaces', default='wet,snow,ice', help='comma-separated, of ' + ','.join(SURFACES)
     )
     parser.add_argument('--seed', type=int, default=0, help='GA seed (same seed, same result)')
-    parser.add_argument('--population', type=int, default=50, help='thesis table 3.2: 50')
-    parser.add_argument('--generations', type=int, default=30, help='thesis table 3.2: 30')
-    parser.add_argument('--output', type=Path, default=Path('runs/tune-0'), help='directory')
+    parser.add_argument(
+        '--population',
+        type=_count('--population', MAX_POPULATION),
+        default=50,
+        help=f'thesis table 3.2: 50 (at most {MAX_POPULATION})',
+    )
+    parser.add_argument(
+        '--generations',
+        type=_count('--generations', MAX_GENERATIONS),
+        default=30,
+        help=f'thesis table 3.2: 30 (at most {MAX_GENERATIONS})',
+    )
+    parser.add_argument(
+        '--output',
+        type=Path,
+        default=Path('runs/tune-0'),
+        help='directory to create (an existing one is refused)',
+    )
     parser.add_argument(
         '--fitness',
         choices=('stop_distance', 'window_distance'),
@@ -144,16 +183,27 @@ def run(args: argparse.Namespace) -> dict[str, object]:
     runner = BatchRunner()
     scenario = runner.model.simulation.default_scenario
     output: Path = args.output
-    output.mkdir(parents=True, exist_ok=True)
+    if output.exists():
+        raise ConfigError(f'{output} exists already: choose another --output')
+    output.mkdir(parents=True)
     results = []
     started = time.perf_counter()
-    for surface in surfaces:
-        base = load_controller_settings(surface=surface).controller_params('cbm')
-        results.append(
-            tune_surface(
-                surface, config, runner, base, scenario, progress_printer(surface, started)
+    interrupted = None
+    try:
+        for surface in surfaces:
+            base = load_controller_settings(surface=surface).controller_params('cbm')
+            results.append(
+                tune_surface(
+                    surface, config, runner, base, scenario, progress_printer(surface, started)
+                )
             )
-        )
+    except KeyboardInterrupt:
+        interrupted = surfaces[len(results)]
+        if not results:
+            raise TuningInterruptedError(
+                f'interrupted while tuning {interrupted}: nothing to write'
+            ) from None
+        surfaces = [r.surface for r in results]
     table = gain_table(results, seed=config.ga.seed)
     save_gain_table(
         output / GAIN_TABLE_FILE,
@@ -179,6 +229,12 @@ def run(args: argparse.Namespace) -> dict[str, object]:
             for r in results
         },
     }
+    if interrupted is not None:
+        (output / SUMMARY_FILE).write_text(json.dumps(summary, indent=2))
+        raise TuningInterruptedError(
+            f'interrupted while tuning {interrupted}; wrote the surfaces done so far '
+            f'({", ".join(surfaces)}) to {output}'
+        )
     if not args.no_graph:
         for r in results:
             summary['surfaces'][r.surface]['graph'] = recheck_on_graph(
@@ -218,14 +274,25 @@ def format_summary(summary: dict[str, object]) -> str:
 def main(argv: list[str] | None = None) -> int:
     """Entry point; exit code 2 with one clear line on bad input."""
     args = build_parser().parse_args(argv)
+    previous = signal.signal(signal.SIGTERM, _raise_interrupt)
     try:
         summary = run(args)
     except (ConfigError, ValueError, OSError, GraphEpisodeError) as error:
         print(f'tune: error: {error}', file=sys.stderr)
         return 2
+    except (TuningInterruptedError, KeyboardInterrupt) as stop:
+        print(f'tune: {stop or "interrupted"}', file=sys.stderr)
+        return EXIT_INTERRUPTED
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     print(format_summary(summary))
     print(f'[tune] wrote {args.output / GAIN_TABLE_FILE}, {HISTORY_FILE}, {SUMMARY_FILE}')
     return 0
+
+
+def _raise_interrupt(signum: int, frame: object) -> None:
+    """SIGTERM handler: unwind like Ctrl-C (what is tuned so far is written)."""
+    raise KeyboardInterrupt
 
 
 if __name__ == '__main__':

@@ -134,7 +134,7 @@ def test_a_stale_sample_is_rejected_and_does_not_move_the_reference(stream):
     assert status.fault_code == AbsStatus.FAULT_OUT_OF_ORDER
     assert 'newest accepted one at 0.599000 s' in status.fault_text
     stream.steady(RECOVERY_SAMPLES)  # steps 602.. stamped from 0.602 s: accepted
-    assert stream.status(cleared).rejected_sample_count == 2
+    stream.status(lambda s: cleared(s) and s.rejected_sample_count == 2)
 
 
 def test_a_sample_stamped_far_in_the_future_is_rejected_and_the_next_one_accepted(stream):
@@ -143,7 +143,7 @@ def test_a_sample_stamped_far_in_the_future_is_rejected_and_the_next_one_accepte
     status = stream.status(faulted(AbsStatus.FAULT_OUT_OF_ORDER))
     assert f'a stamp may lead by at most {MAX_STAMP_LEAD_S:g} s' in status.fault_text
     stream.steady(RECOVERY_SAMPLES)  # the correct stamps go on and are accepted
-    assert stream.status(cleared).rejected_sample_count == 1
+    stream.status(lambda s: cleared(s) and s.rejected_sample_count == 1)
 
 
 def test_a_restarted_sender_is_followed_after_a_run_of_ordered_samples(stream):
@@ -189,7 +189,6 @@ FIRST_FAULT_SCRIPT = textwrap.dedent(
     import rclpy
     from rclpy.context import Context
     from ebike_abs_controller.cbm_node import CbmNode
-from ebike_abs_controller.fault_monitor import MAX_STAMP_LEAD_S
     from ebike_abs_msgs.msg import WheelSpeed
 
     context = Context()

@@ -55,7 +55,7 @@ def test_tune_population_is_bounded(tmp_path, population, capsys):
     with pytest.raises(SystemExit) as done:
         tune.main(['--population', population, '--output', str(tmp_path / 'out')])
     assert done.value.code == 2
-    assert '--population: invalid' in capsys.readouterr().err
+    assert 'tune: error: argument --population: ' in capsys.readouterr().err
     assert not (tmp_path / 'out').exists()
 
 

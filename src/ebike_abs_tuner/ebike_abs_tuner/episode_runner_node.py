@@ -29,6 +29,7 @@ import collections
 import itertools
 import math
 import os
+import signal
 import sys
 import threading
 import traceback
@@ -45,7 +46,7 @@ from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
 
 from ebike_abs_controller.config import ConfigError
-from ebike_abs_controller.node_params import SEED_MAX
+from ebike_abs_controller.node_params import SEED_MAX, SPIN_TIMEOUT_S
 from ebike_abs_controller.tyre import SURFACES
 from ebike_abs_msgs.action import RunEpisode
 from ebike_abs_plant.road import FLAT, ROAD_CLASSES
@@ -353,13 +354,17 @@ class EpisodeRunner(Node):
 def main(args: list[str] | None = None) -> int:
     """Run the episode runner until shutdown; returns the exit code (2 on bad parameters)."""
     rclpy.init(args=args)
+    # SIGHUP (a closed terminal) as Ctrl-C: the episodes stop their processes (SIGTERM comes
+    # through rclpy's handler); a SIGKILL takes them along by their PR_SET_PDEATHSIG
+    signal.signal(signal.SIGHUP, _interrupt)
     node = None
     code = 0
     try:
         node = EpisodeRunner()
         executor = MultiThreadedExecutor(num_threads=node.max_parallel + 2)
         executor.add_node(node)
-        executor.spin()
+        while rclpy.ok():
+            executor.spin_once(timeout_sec=SPIN_TIMEOUT_S)  # Python signal handlers run between
     except ConfigError as error:
         print(f'{NODE_NAME}: error: {error}', file=sys.stderr)
         code = EXIT_BAD_PARAMETER
@@ -371,6 +376,11 @@ def main(args: list[str] | None = None) -> int:
             node.destroy_node()
         rclpy.try_shutdown()
     return code
+
+
+def _interrupt(signum: int, frame: object) -> None:
+    """SIGHUP handler: unwind as a Ctrl-C does."""
+    raise KeyboardInterrupt
 
 
 if __name__ == '__main__':

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import signal
 import sys
 import threading
 import time
@@ -348,6 +349,7 @@ def _wait(future, timeout_s: float = GOAL_TIMEOUT_S):
 def main(args: list[str] | None = None) -> int:
     """Run the tuner until it is done (or Ctrl-C); exit code 1 when tuning failed."""
     rclpy.init(args=args)
+    signal.signal(signal.SIGHUP, _interrupt)  # a closed terminal: as Ctrl-C
     node = None
     code = 0
     try:
@@ -367,6 +369,11 @@ def main(args: list[str] | None = None) -> int:
             node.destroy_node()
         rclpy.try_shutdown()
     return code
+
+
+def _interrupt(signum: int, frame: object) -> None:
+    """SIGHUP handler: unwind as a Ctrl-C does."""
+    raise KeyboardInterrupt
 
 
 if __name__ == '__main__':

@@ -32,6 +32,12 @@ STEADY_RADPS = 60.0  # 21 m/s on a 0.35 m wheel: cruising, the CBM applies
 RECOVERY_SAMPLES = 3
 REPLY_TIMEOUT_S = 5.0
 APPLY = ValveCommand.APPLY
+# the samples here are stamped from 0 s, the node runs on the wall clock: each command is decades
+# "late"; the deadline watch has tests of its own (test_cbm_deadline.py)
+NO_DEADLINE_FAULT = [
+    Parameter('deadline_warn_misses', value=1000),
+    Parameter('deadline_fault_misses', value=1000),
+]
 
 
 class Stream:
@@ -90,6 +96,7 @@ def stream(ros_context, ros_executor, make_node):
             Parameter('surface', value='wet'),
             Parameter('fault_recovery_samples', value=RECOVERY_SAMPLES),
             Parameter('sensor_timeout_s', value=30.0),  # VM stalls must not time out here
+            *NO_DEADLINE_FAULT,
         ],
     )
     try:
@@ -167,6 +174,7 @@ def test_a_dropout_times_out_to_apply_and_the_stream_recovers(ros_context, ros_e
         parameter_overrides=[
             Parameter('sensor_timeout_s', value=0.2),
             Parameter('fault_recovery_samples', value=RECOVERY_SAMPLES),
+            *NO_DEADLINE_FAULT,
         ],
     )
     stream = Stream(make_node, ros_executor, node)

@@ -1,5 +1,6 @@
-"""No node process outlives what started it: SIGKILL and SIGHUP of braking_test, a graph episode
-and episode_runner; a plant that gets no ~/start gives up (issue 14 item 4). Real processes."""
+"""No node process outlives what started it: SIGKILL and SIGHUP of braking_test, SIGKILL of a
+graph episode and of episode_runner; a plant that gets no ~/start gives up (issue 14 item 4).
+Real processes."""
 
 import os
 import signal
@@ -11,6 +12,12 @@ from pathlib import Path
 
 import pytest
 from ament_index_python.packages import get_package_prefix
+from rclpy.action import ActionClient
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+
+from ebike_abs_msgs.action import RunEpisode
+from ros_helpers import private_context, spin_until
 
 START_TIMEOUT_S = 240.0  # config check and node start-up on a loaded 2-core machine
 GONE_TIMEOUT_S = 20.0  # "a few seconds": SIGTERM handling plus interpreter exit, generous
@@ -158,3 +165,41 @@ def test_a_plant_without_a_start_request_gives_up(tmp_path):
     assert done.returncode == 1, done.stderr
     assert 'start_timeout_s 2): waited for a ~/start request; exiting' in done.stderr
     assert 'Traceback' not in done.stderr
+
+
+def test_an_episode_runner_killed_mid_episode_leaves_no_node(tmp_path):
+
+
+    namespace = f'/killed_runner_{os.getpid()}'
+    runner = subprocess.Popen(
+        [executable('ebike_abs_tuner', 'episode_runner'), '--ros-args', '-r', f'__ns:={namespace}',
+         '-p', f'runs_dir:={tmp_path}'],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        env=dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST'),
+    )  # fmt: skip
+    try:
+        with private_context() as context:
+            node = Node('killed_runner_client', context=context)
+            executor = SingleThreadedExecutor(context=context)
+            executor.add_node(node)
+            client = ActionClient(node, RunEpisode, f'{namespace}/run_episode')
+            assert spin_until(executor, client.server_is_ready, START_TIMEOUT_S), 'no server'
+            goal = RunEpisode.Goal(
+                surface='ice', road_class='A', initial_speed_mps=25.0 / 3.6,
+                lever_pressure_bar=70.0, abs_enabled=True, controller='cbm',
+                stop_speed_mps=8.0 / 3.6, max_duration_s=20.0,
+            )  # fmt: skip
+            client.send_goal_async(goal)
+            executor.spin_once(timeout_sec=0.1)
+            nodes = wait_for_nodes(runner, NODES)
+            runner.send_signal(signal.SIGKILL)
+            runner.wait(timeout=10)
+            client.destroy()
+            executor.shutdown(timeout_sec=1.0)
+            node.destroy_node()
+        assert_gone(nodes)
+    finally:
+        if runner.poll() is None:
+            runner.kill()
+            runner.wait()

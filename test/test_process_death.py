@@ -169,7 +169,6 @@ def test_a_plant_without_a_start_request_gives_up(tmp_path):
 
 def test_an_episode_runner_killed_mid_episode_leaves_no_node(tmp_path):
 
-
     namespace = f'/killed_runner_{os.getpid()}'
     runner = subprocess.Popen(
         [executable('ebike_abs_tuner', 'episode_runner'), '--ros-args', '-r', f'__ns:={namespace}',

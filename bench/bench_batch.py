@@ -1,7 +1,9 @@
 """Benchmark of the batch runner (not a test: prints numbers measured side by side in one run).
 
 * one GA generation (50 episodes, wet, 25 -> 8 km/h) and a full 30-generation GA for wet, snow
-  and ice together (stop-distance fitness, thesis table 3.2);
+  and ice together (stop-distance fitness, thesis table 3.2): plain (``--robust none``) and
+  robust (the training scenarios of ``config/ga.yaml``), and how a robust generation's cost grows
+  with the number of scenarios;
 * per-episode speed-up of the batch runner over a plain per-episode Python loop of the same cores
   and over ``scipy.integrate.solve_ivp`` (LSODA) on the same right-hand side;
 * cost against population size N and against the plant step (substeps per control period).
@@ -34,7 +36,8 @@ from ebike_abs_plant.wheel_speed_sensor import (
     sample_sensor,
 )
 from ebike_abs_tuner.batch_runner import BatchRunner, _run_episode
-from ebike_abs_tuner.tuning import load_tuning_config, tune_surface
+from ebike_abs_tuner.scenario_distribution import sample_split
+from ebike_abs_tuner.tuning import ScenarioScorer, load_tuning_config, tune_surface
 
 
 def best_of(repeats: int, function) -> float:
@@ -159,6 +162,15 @@ def solve_ivp_episode(runner: BatchRunner, scenario, controller) -> float:
     return float(state[0, 0])
 
 
+def full_ga(runner: BatchRunner, config) -> float:
+    """Wall time of the GA of ``config`` for wet, snow and ice [s]."""
+    started = time.perf_counter()
+    for surface in ('wet', 'snow', 'ice'):
+        base = load_controller_settings(surface=surface).controller_params('cbm')
+        tune_surface(surface, config, runner, base, runner.model.simulation.default_scenario)
+    return time.perf_counter() - started
+
+
 def main() -> None:
     """Run every measurement and print it."""
     runner = BatchRunner()
@@ -169,12 +181,29 @@ def main() -> None:
     print(f'one generation (N=50, wet, 25->8 km/h): {generation_s:.3f} s  (target <= 0.3 s)')
 
     config = load_tuning_config()
-    started = time.perf_counter()
-    for surface in ('wet', 'snow', 'ice'):
-        base = load_controller_settings(surface=surface).controller_params('cbm')
-        tune_surface(surface, config, runner, base, runner.model.simulation.default_scenario)
-    full_s = time.perf_counter() - started
-    print(f'full GA, wet+snow+ice, 50 x 30 generations: {full_s:.1f} s  (target <= 30 s)')
+    plain = dataclasses.replace(config, fitness=dataclasses.replace(config.fitness, robust='none'))
+    full_s = full_ga(runner, plain)
+    print(f'plain GA (--robust none), wet+snow+ice, 50 x 30: {full_s:.1f} s  (target <= 10 s)')
+    robust_s = full_ga(runner, config)
+    print(
+        f'robust GA (--robust {config.fitness.robust}, {config.train.per_surface} training '
+        f'scenarios per surface), wet+snow+ice, 50 x 30: {robust_s:.1f} s  (target <= 120 s)'
+    )
+    print('cost of one robust generation (N=50) against the number of scenarios S (wet):')
+    for count in (5, 10, 20, 40):
+        split = dataclasses.replace(config.train, per_surface=count)
+        scenarios = sample_split(split, ['wet'], runner.model.simulation.default_scenario)['wet']
+        base = load_controller_settings(surface='wet').controller_params('cbm')
+        started = time.perf_counter()
+        scorer = ScenarioScorer(
+            runner, scenarios, dataclasses.replace(base, kind='none'), config.fitness
+        )
+        setup_s = time.perf_counter() - started
+        elapsed = best_of(2, lambda sc=scorer: sc.scores(sc.run(candidates)))
+        print(
+            f'  S={count:>3}: {elapsed:.3f} s per generation ({elapsed / count:.3f} s per '
+            f'scenario), once per tune: supply bounds and ABS off {setup_s:.2f} s'
+        )
 
     single = candidates[:1]
     batch_per_episode = generation_s / 50

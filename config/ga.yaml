@@ -11,8 +11,13 @@ ga:
   mutation_scale_final: 0.02        #   fraction of each gain's range, shrinking over generations
   seed: 0                           # same seed, same result
 
-# Search space (thesis section 3.1.1: P1 threshold k1, R2 fixed delay, R3 threshold k3).
+# Search space (thesis section 3.1.1: P1 threshold k1, R2 fixed delay, R3 threshold k3). Genes
+# are controller settings (fields of ControllerSettings, the cbm node's parameters, e.g. also
+# hold_time_s, k5_mps2, reference_decel_mps2, estimator_window_samples), each with bounds; one
+# whose ControllerParams field is named otherwise gets its path in params.
 search:
+  genes: [k1_mps2, release_delay_s, k3_mps2]
+  params: {estimator_window_samples: estimator.window_samples}
   tie_k1_k3: true                   # thesis table 3.4 reports k1 = k3: tune them as one gene
   bounds:                           # [lower, upper]
     k1_mps2: [1.0, 100.0]
@@ -25,3 +30,47 @@ fitness:
                                     # window_distance: distance covered within window_s
   window_s: 0.85                    # thesis table 3.3
   lock_penalty_m: 50.0              # added when the wheel locks (relaxed slip < -0.9 for > 50 ms)
+  # robust: none (the default scenario of simulation.yaml only, fitness in metres) or, over the
+  # training scenarios below, mean | worst | cvar of the per-scenario score
+  #   d / supply bound + deep_slip_penalty * (time at deep slip) / (stop time)
+  #                    + abs_off_penalty * max(0, d / ABS off - 1) (+ pitch_over_penalty)
+  # deep slip: below -0.5 on dry and wet, below -0.9 on snow and ice (issue 10).
+  # cvar: the mean of the worst cvar_fraction of the scenarios (see tuning.py for why).
+  robust: cvar
+  cvar_fraction: 0.2
+  deep_slip_penalty: 2.0            # per unit fraction of the stop (10 % at deep slip: +0.2)
+  abs_off_penalty: 5.0              # per unit longer than ABS off (5 % longer: +0.25)
+  pitch_over_penalty: 10.0          # a rider thrown over the bar (two-wheel model)
+  cut_locked_after_s: 0.2           # hopeless candidates: cut once locked this long ...
+  distance_cap_factor: 2.0          # ... or beyond this factor of max(ABS off, supply bound)
+
+# Scenario distribution of the robust tuner (ebike_abs_tuner.scenario_distribution): each split
+# is drawn with its own seed, per surface, reproducibly. The test split is never scored during
+# the search: other sampling seed, road seeds from a disjoint range, road classes and lever rise
+# times not in training, and issue 9's acceptance roads (flat, then acceptance_seeds seeds per
+# class at 25 km/h and a 70 bar step). Ranges are [low, high].
+scenarios:
+  train:
+    seed: 0
+    per_surface: 20                 # issue 10: >= 20 scenarios per surface and candidate
+    road_classes: [A, B, C]
+    road_seeds: [0, 10000]          # profile seeds drawn from [low, high)
+    lever_pressure_bar: [40.0, 100.0]
+    lever_rise_time_s: [0.0, 0.3]
+    initial_speed_kmh: [15.0, 45.0] # S-pedelecs reach 45 km/h
+    mass_scale: [0.7, 1.3]          # bike + rider mass +-30 %
+    mu_jump_probability: 0.25       # one jump to another surface (high->low or low->high) ...
+    mu_jump_position_m: [0.5, 6.0]  # ... this far into the stop
+  test:
+    seed: 1
+    per_surface: 20
+    road_classes: [flat, A, B, C, D]  # flat and D: classes not in training
+    road_seeds: [10000, 20000]        # never a training road
+    lever_pressure_bar: [40.0, 100.0]
+    lever_rise_time_s: [0.3, 0.6]     # slower lever pulls than in training
+    initial_speed_kmh: [15.0, 45.0]
+    mass_scale: [0.7, 1.3]
+    mu_jump_probability: 0.25
+    mu_jump_position_m: [0.5, 6.0]
+    acceptance_classes: [A, B]        # plus issue 9's acceptance scenarios
+    acceptance_seeds: 10

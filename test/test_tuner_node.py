@@ -1,5 +1,7 @@
 """The ``tuner`` node in-process: GA on the batch runner, one GenerationReport per generation."""
 
+import math
+
 import pytest
 from rclpy.exceptions import InvalidParameterValueException
 from rclpy.parameter import Parameter
@@ -38,6 +40,7 @@ def test_tuner_reports_every_generation_and_writes_the_gain_table(
             generations=3,
             output_dir=str(tmp_path),
             recheck_on_graph=False,
+            robust='none',
         ),
     )
     ros_executor.add_node(node)
@@ -58,6 +61,7 @@ def test_tuner_reports_every_generation_and_writes_the_gain_table(
     last = reports[2]
     assert last.population_size == 8 and len(last.population) == 8 * len(last.gain_names)
     assert list(last.gain_names) == ['k1_mps2', 'release_delay_s']
+    assert last.train_fitness == last.best_fitness and math.isnan(last.test_fitness)
     assert last.best_fitness <= min(last.fitness) + 1e-9
     assert reports[0].best_fitness >= last.best_fitness  # elitism: never worse
     table = load_gain_table(tmp_path / 'cbm_gains.yaml')

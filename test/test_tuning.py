@@ -6,6 +6,7 @@ import json
 import numpy as np
 import pytest
 
+from ebike_abs_controller.config import ConfigError
 from ebike_abs_controller.controller import load_controller_settings
 from ebike_abs_controller.gain_table import load_gain_table
 from ebike_abs_tuner import simulate, tune
@@ -19,10 +20,12 @@ def runner() -> BatchRunner:
     return BatchRunner(PlantModel.thesis())
 
 
-def short_config(seed: int = 0):
+def short_config(seed: int = 0, robust: str = 'none'):
+    """A short GA; robust none (the default scenario only) unless asked."""
     config = load_tuning_config()
     ga = dataclasses.replace(config.ga, population_size=20, generations=8, seed=seed)
-    return dataclasses.replace(config, ga=ga)
+    fitness = dataclasses.replace(config.fitness, robust=robust)
+    return dataclasses.replace(config, ga=ga, fitness=fitness)
 
 
 def test_short_ga_on_wet_beats_thesis_gains_without_locking(runner):
@@ -69,6 +72,8 @@ def test_tune_cli_writes_a_gain_table_the_cbm_settings_load(tmp_path, capsys):
             '--output',
             str(out),
             '--no-graph',
+            '--robust',
+            'none',
         ]
     )
     assert code == 0
@@ -130,3 +135,57 @@ def test_simulate_bad_values_give_one_clear_line(argv, fragment, capsys):
     assert simulate.main(argv) == 2
     err = capsys.readouterr().err
     assert fragment in err and 'Traceback' not in err
+
+
+def test_short_robust_ga_improves_its_test_fitness_over_the_thesis_gains(runner, tmp_path):
+    config = short_config(robust='cvar')
+    config = dataclasses.replace(config, ga=dataclasses.replace(config.ga, generations=5))
+    thesis = load_controller_settings(
+        surface='wet', k1_mps2=16.38, k3_mps2=16.38, release_delay_s=0.001
+    ).controller_params('cbm')
+    scenario = runner.model.simulation.default_scenario
+    progress = []
+    result = tune_surface('wet', config, runner, thesis, scenario, progress.append)
+    assert result.train_kpis['scenarios'] >= 20 and result.test_kpis['scenarios'] >= 40
+    # scored on the training scenarios only; the held-out test set is better too
+    assert result.test_kpis['fitness'] < result.baseline_test_kpis['fitness']
+    assert result.test_kpis['epsilon_mean'] >= 1.0  # the supply bound is a bound
+    assert [p.result.generation for p in progress] == [1, 2, 3, 4, 5]
+    assert all(np.isfinite(p.test_fitness) and p.remaining_s >= 0.0 for p in progress)
+    assert progress[-1].train_fitness == result.fitness
+
+
+def test_tune_cli_summary_holds_train_and_test_kpis_per_surface(tmp_path, capsys):
+    out = tmp_path / 'robust'
+    argv = ['--surfaces', 'wet', '--population', '6', '--generations', '2', '--output', str(out)]
+    assert tune.main([*argv, '--no-graph', '--robust', 'mean']) == 0
+    printed = capsys.readouterr().out
+    assert 'test' in printed and 'left' in printed
+    entry = json.loads((out / 'summary.json').read_text())['surfaces']['wet']
+    for split in ('train', 'test', 'shipped_gains_test'):
+        assert entry[split]['epsilon_mean'] >= 1.0
+    batch = entry['batch']
+    assert batch['pitch_over'] or batch['braking_distance_m'] >= entry['supply_bound_m']
+
+
+def test_genes_are_controller_settings_written_into_the_controller_parameters():
+    config = load_tuning_config()
+    genes = ('k1_mps2', 'release_delay_s', 'k3_mps2', 'hold_time_s', 'estimator_window_samples')
+    bounds = {
+        **config.search.bounds,
+        'hold_time_s': (0.0, 0.05),
+        'estimator_window_samples': (5, 31),
+    }
+    space = dataclasses.replace(config.search, genes=genes, bounds=bounds)
+    assert space.gene_names == (
+        'k1_mps2',
+        'release_delay_s',
+        'hold_time_s',
+        'estimator_window_samples',
+    )
+    base = load_controller_settings(surface='wet').controller_params('cbm')
+    tuned = space.controller(base, np.array([20.0, 0.05, 0.01, 12.6]))
+    assert tuned.cbm.k1_mps2 == tuned.cbm.k3_mps2 == 20.0 and tuned.cbm.hold_time_s == 0.01
+    assert tuned.estimator.window_samples == 13  # whole-number setting, rounded
+    with pytest.raises(ConfigError, match='controller settings'):
+        dataclasses.replace(config.search, genes=('k1_mps2', 'no_such_setting'))

@@ -12,3 +12,6 @@ uint32 population_size
 float64[] population                  # row-major population_size x len(gain_names)
 float64[] fitness                     # one per candidate
 float64 elapsed_s                     # wall time since the GA started
+float64 train_fitness                 # best candidate's fitness on the training scenarios
+float64 test_fitness                  # its fitness on the held-out test scenarios (NaN: none)
+float64 remaining_s                   # expected wall time left for this surface

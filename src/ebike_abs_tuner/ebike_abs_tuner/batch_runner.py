@@ -94,7 +94,8 @@ K_PITCH_OVER = 12
 K_MAX_PITCH_DEG = 13
 K_MAX_REAR_LIFT_M = 14
 K_REAR_LIFT_TIME_S = 15
-KPI_COUNT = 16
+K_LOCKED_TIME_S = 16
+KPI_COUNT = 17
 
 # trace channels (record=True)
 TRACE_CHANNELS = (
@@ -212,6 +213,7 @@ class BatchResult:
             'peak_fx_n': float(row[K_PEAK_FX_N]),
             'mean_decel_mps2': float(row[K_MEAN_DECEL_MPS2]),
             'near_lock_time_s': float(row[K_NEAR_LOCK_TIME_S]),
+            'locked_time_s': float(row[K_LOCKED_TIME_S]),
             'cut_short': bool(row[K_CUT_SHORT] > 0.5),
             'end_time_s': float(row[K_END_TIME_S]),
             'end_speed_mps': float(row[K_END_SPEED_MPS]),
@@ -514,6 +516,7 @@ def _run_episode(
     locked_for = 0.0
     locked = False
     near_lock_time = 0.0
+    locked_time = 0.0
     distance = 0.0
     end_time = 0.0
     stopped = False
@@ -602,6 +605,8 @@ def _run_episode(
         peak_fx = max(peak_fx, abs(outputs[i, bd.O_FX]))
         if slip < NEAR_LOCK_SLIP:
             near_lock_time += period
+        if slip < LOCK_SLIP:
+            locked_time += period
         max_pitch = max(max_pitch, row[bd.S_PITCH])
         max_lift = max(max_lift, outputs[i, bd.O_REAR_LIFT])
         if bd.rear_lifted(row):
@@ -656,6 +661,7 @@ def _run_episode(
         (initial_speed - end_speed) / braking_time if braking_time > 0 else 0.0
     )
     kpis[i, K_NEAR_LOCK_TIME_S] = near_lock_time
+    kpis[i, K_LOCKED_TIME_S] = locked_time
     kpis[i, K_CUT_SHORT] = 1.0 if cut else 0.0
     kpis[i, K_END_TIME_S] = end_time
     kpis[i, K_END_SPEED_MPS] = end_speed

@@ -28,9 +28,11 @@ from ebike_abs_controller.gain_table import save_gain_table
 from ebike_abs_controller.tyre import SURFACES
 from ebike_abs_plant.scenario import Scenario
 from ebike_abs_tuner.batch_runner import BatchRunner
-from ebike_abs_tuner.genetic_algorithm import GenerationResult
 from ebike_abs_tuner.graph_episode import EpisodeRequest, GraphEpisodeError, run_graph_episode
+from ebike_abs_tuner.supply_bound import supply_bound
 from ebike_abs_tuner.tuning import (
+    ROBUST_MODES,
+    GenerationProgress,
     SurfaceTuning,
     TuningConfig,
     gain_table,
@@ -102,9 +104,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--untie-k3', action='store_true', help='tune k3 apart from k1')
     parser.add_argument(
         '--robust',
-        choices=('none', 'mean', 'worst'),
+        choices=ROBUST_MODES,
         default=None,
-        help='fitness over the road seeds/classes of config/ga.yaml',
+        help='none: the default scenario only; mean | worst | cvar over the training scenarios '
+        'of config/ga.yaml (default: its fitness.robust)',
     )
     parser.add_argument(
         '--no-graph',
@@ -137,17 +140,26 @@ def configure(args: argparse.Namespace) -> TuningConfig:
         fitness = dataclasses.replace(fitness, kind=args.fitness)
     if args.robust is not None:
         fitness = dataclasses.replace(fitness, robust=args.robust)
-    return TuningConfig(ga=ga, search=search, fitness=fitness)
+    return dataclasses.replace(config, ga=ga, search=search, fitness=fitness)
 
 
-def progress_printer(surface: str, started: float) -> Callable[[GenerationResult], None]:
-    """A GA callback printing one line per generation."""
+def progress_printer(surface: str, started: float) -> Callable[[GenerationProgress], None]:
+    """A GA callback printing one line per generation: best, mean, test KPIs, time left."""
 
-    def show(generation: GenerationResult) -> None:
+    def show(progress: GenerationProgress) -> None:
+        generation = progress.result
+        test = progress.test_kpis
+        test_text = (
+            f', test {progress.test_fitness:7.4f} (eps mean {test["epsilon_mean"]:.3f}, '
+            f'{test["longer_than_abs_off"]} longer than ABS off)'
+            if test
+            else ''
+        )
         print(
-            f'[tune] {surface:<4} generation {generation.generation:>3}: '
-            f'best {generation.best_fitness_so_far:8.3f} m, mean {generation.mean_fitness:8.3f} m,'
-            f' {time.perf_counter() - started:6.1f} s',
+            f'[tune] {surface:<4} generation {generation.generation:>3}/'
+            f'{progress.generations_total}: best {generation.best_fitness_so_far:8.4f}, '
+            f'mean {generation.mean_fitness:8.4f}{test_text}, '
+            f'{time.perf_counter() - started:6.1f} s, ~{progress.remaining_s:5.1f} s left',
             flush=True,
         )
 
@@ -224,7 +236,13 @@ def run(args: argparse.Namespace) -> dict[str, object]:
                 'fitness': r.fitness,
                 'batch': r.episode,
                 'abs_off_distance_m': r.abs_off_distance_m,
+                'supply_bound_m': supply_bound(
+                    runner, [base_scenario(scenario, r.surface)]
+                ).episode(0)['braking_distance_m'],
                 'elapsed_s': r.elapsed_s,
+                'train': r.train_kpis,
+                'test': r.test_kpis,
+                'shipped_gains_test': r.baseline_test_kpis,
             }
             for r in results
         },
@@ -245,6 +263,11 @@ def run(args: argparse.Namespace) -> dict[str, object]:
     return summary
 
 
+def base_scenario(scenario: Scenario, surface: str) -> Scenario:
+    """The default scenario on ``surface``."""
+    return scenario.with_changes(surface=surface)
+
+
 def recheck_on_graph(scenario: Scenario, gains: dict[str, float], bag_path: Path) -> dict:
     """Run one CBM episode with ``gains`` on the node graph, recorded to ``bag_path``."""
     request = EpisodeRequest(scenario=scenario, controller='cbm', gains=gains, bag_path=bag_path)
@@ -255,7 +278,8 @@ def format_summary(summary: dict[str, object]) -> str:
     """The gain table as printed at the end, like thesis table 3.4."""
     lines = [
         f'{"surface":<8}{"k1=k3 [m/s2]":>14}{"k3 [m/s2]":>11}{"delay k2 [s]":>14}'
-        f'{"batch [m]":>11}{"graph [m]":>11}{"ABS off [m]":>13}{"locked":>8}'
+        f'{"batch [m]":>11}{"graph [m]":>11}{"ABS off [m]":>13}{"bound [m]":>11}{"eps":>7}'
+        f'{"locked":>8}'
     ]
     for surface, entry in summary['surfaces'].items():
         gains, batch = entry['gains'], entry['batch']
@@ -265,10 +289,37 @@ def format_summary(summary: dict[str, object]) -> str:
             f'{surface:<8}{gains["k1_mps2"]:>14.2f}{gains["k3_mps2"]:>11.2f}'
             f'{gains["release_delay_s"]:>14.4f}{batch["braking_distance_m"]:>11.3f}'
             f'{graph_text:>11}'
-            f'{entry["abs_off_distance_m"]:>13.3f}{str(batch["locked"]):>8}'
+            f'{entry["abs_off_distance_m"]:>13.3f}{_bound_columns(entry, batch)}'
+            f'{str(batch["locked"]):>8}'
         )
+    robust = [(surface, e) for surface, e in summary['surfaces'].items() if e.get('train')]
+    if robust:
+        lines.append(
+            f'{"surface":<8}{"split":<7}{"n":>4}{"fitness":>9}{"eps mean":>10}{"eps worst":>11}'
+            f'{"bound mean [m]":>16}{">ABS off":>10}{"deep slip":>11}{"locked":>8}'
+        )
+        for surface, entry in robust:
+            for split in ('train', 'test', 'shipped_gains_test'):
+                k = entry[split]
+                if not k:
+                    continue
+                label = {'train': 'train', 'test': 'test', 'shipped_gains_test': 'base'}[split]
+                lines.append(
+                    f'{surface:<8}{label:<7}{k["scenarios"]:>4}{k["fitness"]:>9.4f}'
+                    f'{k["epsilon_mean"]:>10.4f}{k["epsilon_worst"]:>11.4f}'
+                    f'{k["supply_bound_mean_m"]:>16.3f}{k["longer_than_abs_off"]:>10}'
+                    f'{k["deep_slip_fraction_mean"]:>11.4f}{k["locked"]:>8}'
+                )
     lines.append(f'total {summary["elapsed_s"]:.1f} s')
     return '\n'.join(lines)
+
+
+def _bound_columns(entry: dict, batch: dict) -> str:
+    """Supply bound and epsilon columns (blank when the summary has no bound)."""
+    bound = entry.get('supply_bound_m')
+    if bound is None:
+        return f'{"-":>11}{"-":>7}'
+    return f'{bound:>11.3f}{batch["braking_distance_m"] / bound:>7.3f}'
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import signal
 import sys
 import threading
@@ -38,6 +39,7 @@ from ebike_abs_tuner import tune
 from ebike_abs_tuner.batch_runner import BatchRunner
 from ebike_abs_tuner.genetic_algorithm import GenerationResult, GeneticAlgorithm
 from ebike_abs_tuner.tuning import (
+    GenerationProgress,
     SurfaceTuning,
     TuningConfig,
     gain_table,
@@ -72,7 +74,7 @@ class TunerNode(Node):
         )
         self.declare_parameter('output_dir', 'runs/tuner-0', text(description='gain table here'))
         self.declare_parameter('fitness', '', text(description='stop_distance | window_distance'))
-        self.declare_parameter('robust', '', text(description='none | mean | worst'))
+        self.declare_parameter('robust', '', text(description='none | mean | worst | cvar'))
         self.declare_parameter('evaluator', 'batch', text(description='batch | episode_runners'))
         # a string array needs one element for its type to be known: [''] means none
         self.declare_parameter('episode_runners', [''], text(description='RunEpisode action names'))
@@ -198,12 +200,25 @@ class TunerNode(Node):
     def _reporter(self, surface: str, config: TuningConfig, started: float):
         names = list(config.search.gene_names)
 
-        def report(generation: GenerationResult) -> None:
+        def report(progress: GenerationProgress | GenerationResult) -> None:
+            if isinstance(progress, GenerationResult):  # episode runners: no test set
+                progress = GenerationProgress(
+                    surface,
+                    progress,
+                    config.ga.generations,
+                    0.0,
+                    0.0,
+                    progress.best_fitness_so_far,
+                    math.nan,
+                    {},
+                )
+            generation = progress.result
             elapsed = time.perf_counter() - started
             self.get_logger().info(
                 f'{surface} generation {generation.generation}/{config.ga.generations}: best '
-                f'{generation.best_fitness_so_far:.3f} m, mean {generation.mean_fitness:.3f} m, '
-                f'{elapsed:.1f} s'
+                f'{generation.best_fitness_so_far:.4f}, mean {generation.mean_fitness:.4f}, '
+                f'test {progress.test_fitness:.4f}, {elapsed:.1f} s, '
+                f'~{progress.remaining_s:.0f} s left'
             )
             message = GenerationReport()
             message.header.stamp = self.get_clock().now().to_msg()
@@ -218,6 +233,9 @@ class TunerNode(Node):
             message.population = [float(g) for g in generation.population.ravel()]
             message.fitness = [float(f) if np.isfinite(f) else 1e9 for f in generation.fitness]
             message.elapsed_s = elapsed
+            message.train_fitness = float(progress.train_fitness)
+            message.test_fitness = float(progress.test_fitness)
+            message.remaining_s = float(progress.remaining_s)
             self.report_publisher.publish(message)
 
         return report
@@ -229,7 +247,7 @@ class TunerNode(Node):
         windowed = settings.kind == 'window_distance'
 
         def evaluate(population: np.ndarray) -> np.ndarray:
-            controllers = [with_gains(base, space.gains(genes)) for genes in population]
+            controllers = [space.controller(base, genes) for genes in population]
             episodes = self._run_goals(scenario, controllers, windowed, settings.window_s)
             return np.array(
                 [
@@ -241,7 +259,8 @@ class TunerNode(Node):
         started = time.perf_counter()
         result = GeneticAlgorithm(space.lower, space.upper, config.ga).run(evaluate, report)
         gains = space.gains(result.best_genes)
-        best = self._run_goals(scenario, [with_gains(base, gains)], windowed, settings.window_s)[0]
+        best_controller = with_gains(base, gains, space.params)
+        best = self._run_goals(scenario, [best_controller], windowed, settings.window_s)[0]
         off = self._run_goals(
             scenario, [dataclasses.replace(base, kind='none')], windowed, settings.window_s
         )[0]

@@ -12,8 +12,23 @@ A candidate whose wheel locks (relaxed slip below -0.9 for more than 50 ms) gets
 its remaining distance extrapolated at its mean deceleration plus the same penalty. Hopeless
 episodes are cut short (locked for ``cut_locked_after_s``, or beyond ``distance_cap_factor`` times
 the ABS-off distance) and extrapolated the same way, which saves most of the time on ice.
-With ``robust: mean`` or ``worst`` each candidate runs on every road seed x road class listed and
-the fitness is the mean or worst case over them.
+Robust tuning (``robust: mean | worst | cvar``): each candidate runs on every training scenario
+of the surface (:mod:`ebike_abs_tuner.scenario_distribution`, ``scenarios.train`` of
+``config/ga.yaml``, >= 20 per surface) and is scored per scenario, dimensionless:
+
+    score = d / d_bound + w_deep * t_deep / t_stop + w_off * max(0, d / d_off - 1)
+            (+ pitch_over_penalty if the bike pitched over)
+
+with ``d_bound`` the scenario's supply bound (:mod:`ebike_abs_tuner.supply_bound`), ``t_deep`` the
+time at slip below -0.5 (dry, wet) or -0.9 (snow, ice), ``d_off`` the ABS-off stop (left out when
+ABS off pitched over: no yardstick then). The supply bounds and ABS-off stops of the scenarios are
+computed once; every candidate sees the same scenarios (common random numbers), and hopeless
+episodes are cut short as above. The scores are aggregated over the scenarios as their mean, their
+worst, or (default) their CVaR: the mean of the worst ``cvar_fraction`` (20 %). CVaR is the
+choice because the mean lets a candidate buy a few locked or longer-than-ABS-off stops with many
+slightly shorter ones, which is exactly the overfitting a robust tune must avoid, while the worst
+case alone hangs the whole search on one scenario (often one no gain can fix) and is noisy. The
+test scenarios (``scenarios.test``) are never scored during the search; their KPIs are reported.
 """
 
 from __future__ import annotations
@@ -21,51 +36,82 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from ebike_abs_controller.config import ConfigError, config_path, load_yaml
-from ebike_abs_controller.controller import ControllerParams
+from ebike_abs_controller.controller import ControllerParams, ControllerSettings
 from ebike_abs_controller.gain_table import SurfaceGains
 from ebike_abs_plant.scenario import Scenario
-from ebike_abs_tuner.batch_runner import BatchResult, BatchRunner
+from ebike_abs_tuner.batch_runner import (
+    K_CUT_SHORT,
+    K_DISTANCE_M,
+    K_END_SPEED_MPS,
+    K_END_TIME_S,
+    K_LOCKED,
+    K_LOCKED_TIME_S,
+    K_MEAN_DECEL_MPS2,
+    K_NEAR_LOCK_TIME_S,
+    K_PITCH_OVER,
+    K_STOPPED,
+    LOCK_SLIP,
+    BatchResult,
+    BatchRunner,
+)
 from ebike_abs_tuner.genetic_algorithm import (
     GaResult,
     GaSettings,
     GenerationResult,
     GeneticAlgorithm,
 )
+from ebike_abs_tuner.scenario_distribution import SplitSettings, check_disjoint, scenario_sets
+from ebike_abs_tuner.supply_bound import supply_bound
 
 PACKAGE = 'ebike_abs_tuner'
 FITNESS_KINDS = ('stop_distance', 'window_distance')
-ROBUST_MODES = ('none', 'mean', 'worst')
+ROBUST_MODES = ('none', 'mean', 'worst', 'cvar')
+DEEP_SLIP = {'dry': -0.5, 'wet': -0.5, 'snow': -0.9, 'ice': -0.9}  # issue 10's thresholds
 GAIN_NAMES = ('k1_mps2', 'release_delay_s', 'k3_mps2')
 
 
 @dataclass(frozen=True)
 class SearchSpace:
-    """Genes and their bounds."""
+    """Genes and their bounds: a list of controller settings (``search`` of config/ga.yaml).
+
+    Each gene is a field of :class:`~ebike_abs_controller.controller.ControllerSettings` (the
+    ``cbm`` node's parameters); its value is written into the same-named field of the resolved
+    :class:`~ebike_abs_controller.controller.ControllerParams` (searched through its nested
+    settings), or into the field ``params`` names for it (``estimator.window_samples``).
+    Whole-number fields are rounded. With ``tie_k1_k3`` the gene ``k3_mps2`` follows ``k1_mps2``
+    (the thesis's table 3.4 has k1 = k3) instead of being searched.
+    """
 
     tie_k1_k3: bool
     bounds: dict[str, tuple[float, float]]
+    genes: tuple[str, ...] = GAIN_NAMES
+    params: dict[str, str] = dataclasses.field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        settings = {f.name for f in dataclasses.fields(ControllerSettings)}
+        unknown = [name for name in self.genes if name not in settings]
+        if unknown:
+            raise ConfigError(f'search genes {unknown} are not controller settings')
+        if self.tie_k1_k3 and 'k1_mps2' not in self.genes:
+            raise ConfigError('tie_k1_k3 needs the gene k1_mps2')
         for name in self.gene_names:
             if name not in self.bounds:
                 raise ConfigError(f'search bounds lack {name!r}')
             low, high = self.bounds[name]
-            if not (math.isfinite(low) and math.isfinite(high) and 0.0 <= low < high):
-                raise ConfigError(
-                    f'search bounds of {name}: [{low}, {high}] is not 0 <= low < high'
-                )
+            if not (math.isfinite(low) and math.isfinite(high) and low < high):
+                raise ConfigError(f'search bounds of {name}: [{low}, {high}] is not low < high')
 
     @property
     def gene_names(self) -> tuple[str, ...]:
-        """Names of the genes, in gene order."""
-        return GAIN_NAMES[:2] if self.tie_k1_k3 else GAIN_NAMES
+        """Names of the genes searched, in gene order."""
+        return tuple(g for g in self.genes if not (self.tie_k1_k3 and g == 'k3_mps2'))
 
     @property
     def lower(self) -> np.ndarray:
@@ -78,10 +124,15 @@ class SearchSpace:
         return np.array([self.bounds[name][1] for name in self.gene_names])
 
     def gains(self, genes: np.ndarray) -> dict[str, float]:
-        """Gains of one gene vector (D,): k1_mps2, k3_mps2 and release_delay_s."""
+        """Settings of one gene vector (D,) by name (k3_mps2 = k1_mps2 when tied)."""
         values = dict(zip(self.gene_names, (float(g) for g in genes), strict=True))
-        values.setdefault('k3_mps2', values['k1_mps2'])
+        if self.tie_k1_k3:
+            values['k3_mps2'] = values['k1_mps2']
         return values
+
+    def controller(self, base: ControllerParams, genes: np.ndarray) -> ControllerParams:
+        """``base`` with the settings of one gene vector written in."""
+        return with_gains(base, self.gains(genes), self.params)
 
 
 @dataclass(frozen=True)
@@ -93,23 +144,33 @@ class FitnessSettings:
     lock_penalty_m: float = 50.0
     cut_locked_after_s: float = 0.2
     distance_cap_factor: float = 2.0
-    robust: str = 'none'
-    road_seeds: tuple[int, ...] = (0,)
-    road_classes: tuple[str, ...] = ()
+    robust: str = 'cvar'
+    cvar_fraction: float = 0.2
+    deep_slip_penalty: float = 2.0
+    abs_off_penalty: float = 5.0
+    pitch_over_penalty: float = 10.0
 
     def __post_init__(self) -> None:
         if self.kind not in FITNESS_KINDS:
             raise ConfigError(f'fitness kind {self.kind!r} is not one of {list(FITNESS_KINDS)}')
         if self.robust not in ROBUST_MODES:
             raise ConfigError(f'robust {self.robust!r} is not one of {list(ROBUST_MODES)}')
-        for name in ('window_s', 'lock_penalty_m', 'cut_locked_after_s', 'distance_cap_factor'):
+        for name in (
+            'window_s',
+            'lock_penalty_m',
+            'cut_locked_after_s',
+            'distance_cap_factor',
+            'deep_slip_penalty',
+            'abs_off_penalty',
+            'pitch_over_penalty',
+        ):
             value = getattr(self, name)
             if not isinstance(value, (int, float)) or not value >= 0.0:
                 raise ConfigError(f'fitness {name} = {value!r} must be a number >= 0')
         if self.kind == 'window_distance' and not self.window_s > 0.0:
             raise ConfigError(f'window_distance needs window_s > 0, got {self.window_s!r}')
-        if not self.road_seeds:
-            raise ConfigError('fitness road_seeds must list at least one seed')
+        if not 0.0 < self.cvar_fraction <= 1.0:
+            raise ConfigError(f'fitness cvar_fraction = {self.cvar_fraction!r} not in (0, 1]')
 
 
 @dataclass(frozen=True)
@@ -119,6 +180,8 @@ class TuningConfig:
     ga: GaSettings
     search: SearchSpace
     fitness: FitnessSettings
+    train: SplitSettings
+    test: SplitSettings
 
 
 def load_tuning_config(path: str | Path | None = None) -> TuningConfig:
@@ -129,22 +192,180 @@ def load_tuning_config(path: str | Path | None = None) -> TuningConfig:
         ga = GaSettings.from_mapping(data['ga'])
         search = data['search']
         bounds = {name: tuple(float(v) for v in pair) for name, pair in search['bounds'].items()}
-        space = SearchSpace(tie_k1_k3=bool(search['tie_k1_k3']), bounds=bounds)
-        fitness_data = dict(data['fitness'])
-        for key in ('road_seeds', 'road_classes'):
-            if key in fitness_data:
-                fitness_data[key] = tuple(fitness_data[key])
-        fitness = FitnessSettings(**fitness_data)
+        space = SearchSpace(
+            tie_k1_k3=bool(search['tie_k1_k3']),
+            bounds=bounds,
+            genes=tuple(search.get('genes', GAIN_NAMES)),
+            params=dict(search.get('params') or {}),
+        )
+        fitness = FitnessSettings(**data['fitness'])
+        train = SplitSettings.from_mapping(data['scenarios']['train'], f'{path}:scenarios.train')
+        test = SplitSettings.from_mapping(data['scenarios']['test'], f'{path}:scenarios.test')
+        check_disjoint(train, test)
     except KeyError as error:
         raise ConfigError(f'{path}: missing key {error}') from None
+    except ConfigError:
+        raise
     except (TypeError, ValueError) as error:
         raise ConfigError(f'{path}: {error}') from None
-    return TuningConfig(ga=ga, search=space, fitness=fitness)
+    return TuningConfig(ga=ga, search=space, fitness=fitness, train=train, test=test)
 
 
-def with_gains(base: ControllerParams, gains: dict[str, float]) -> ControllerParams:
-    """``base`` (a CBM controller) with the gains k1_mps2, k3_mps2, release_delay_s replaced."""
-    return dataclasses.replace(base, cbm=dataclasses.replace(base.cbm, **gains))
+def with_gains(
+    base: ControllerParams, gains: Mapping[str, float], params: Mapping[str, str] | None = None
+) -> ControllerParams:
+    """``base`` with the settings ``gains`` (name to value) written into its fields.
+
+    A name goes to the field ``params[name]`` (a dotted path such as ``estimator.window_samples``)
+    or to the same-named field of ``base`` or of one of its nested settings; whole-number fields
+    are rounded. Raises ConfigError for a name with no such field.
+    """
+    result = base
+    for name, value in gains.items():
+        path = (params or {}).get(name) or _field_path(base, name)
+        result = _replaced(result, path.split('.'), value)
+    return result
+
+
+def _field_path(params: object, name: str) -> str:
+    """Dotted path of the field ``name`` in ``params`` or its nested dataclasses."""
+    names = {f.name for f in dataclasses.fields(params)}
+    if name in names:
+        return name
+    for field in dataclasses.fields(params):
+        value = getattr(params, field.name)
+        if dataclasses.is_dataclass(value) and name in {f.name for f in dataclasses.fields(value)}:
+            return f'{field.name}.{name}'
+    raise ConfigError(
+        f'gene {name!r}: no such field in the controller parameters (give its path in '
+        'search.params of config/ga.yaml)'
+    )
+
+
+def _replaced(params: object, path: list[str], value: float) -> object:
+    """``params`` with the field at ``path`` set to ``value`` (rounded for whole numbers)."""
+    head = path[0]
+    current = getattr(params, head)
+    if len(path) > 1:
+        return dataclasses.replace(params, **{head: _replaced(current, path[1:], value)})
+    if isinstance(current, int) and not isinstance(current, bool):
+        value = int(round(value))
+    return dataclasses.replace(params, **{head: value})
+
+
+class ScenarioScorer:
+    """Scores of controllers on a fixed scenario set against its supply bounds (robust fitness).
+
+    The supply bound and the ABS-off stop of every scenario are computed once, here; each
+    population then runs as one batch of (scenarios x candidates) episodes, every candidate on
+    the same scenarios (common random numbers).
+    """
+
+    def __init__(
+        self,
+        runner: BatchRunner,
+        scenarios: Sequence[Scenario],
+        abs_off: ControllerParams,
+        settings: FitnessSettings,
+    ) -> None:
+        self.runner = runner
+        self.scenarios = tuple(scenarios)
+        self.settings = settings
+        self.bound_m = supply_bound(runner, self.scenarios).braking_distance_m
+        off = runner.run(self.scenarios, [abs_off])
+        self.abs_off_m = off.braking_distance_m
+        self.abs_off_pitched_over = off.kpis[:, K_PITCH_OVER] > 0.5
+        self.deep_slip = np.array([DEEP_SLIP[s.surface] for s in self.scenarios])
+
+    def run(self, controllers: Sequence[ControllerParams]) -> BatchResult:
+        """All (scenario, controller) episodes, scenario-major: row s * N + n."""
+        count = len(controllers)
+        cap = self.settings.distance_cap_factor * np.maximum(self.abs_off_m, self.bound_m)
+        return self.runner.run(
+            [s for s in self.scenarios for _ in range(count)],
+            [c for _ in self.scenarios for c in controllers],
+            lock_abort_s=self.settings.cut_locked_after_s or math.inf,
+            distance_cap_m=float(cap.max()) if self.settings.distance_cap_factor > 0 else math.inf,
+        )
+
+    def scores(self, result: BatchResult) -> np.ndarray:
+        """Per-scenario scores (S, N) of a :meth:`run` result (see the module docstring)."""
+        kpis = result.kpis.reshape(len(self.scenarios), -1, result.kpis.shape[1])
+        distance = kpis[:, :, K_DISTANCE_M]
+        stopped = kpis[:, :, K_STOPPED] > 0.5
+        cut = kpis[:, :, K_CUT_SHORT] > 0.5
+        # not stopped within the maximum duration: the rest extrapolated at the mean deceleration
+        remaining = np.maximum(
+            kpis[:, :, K_END_SPEED_MPS] ** 2
+            - np.array([s.stop_speed_mps**2 for s in self.scenarios])[:, None],
+            0.0,
+        ) / (2.0 * np.maximum(kpis[:, :, K_MEAN_DECEL_MPS2], 0.1))
+        distance = np.where(~stopped & ~cut, distance + remaining, distance)
+        epsilon = distance / self.bound_m[:, None]
+        deep_time = np.where(
+            self.deep_slip[:, None] < -0.7,
+            kpis[:, :, K_LOCKED_TIME_S],
+            kpis[:, :, K_NEAR_LOCK_TIME_S],
+        )
+        deep_fraction = deep_time / np.maximum(kpis[:, :, K_END_TIME_S], 1e-3)
+        longer = np.where(
+            self.abs_off_pitched_over[:, None],
+            0.0,
+            np.maximum(distance / self.abs_off_m[:, None] - 1.0, 0.0),
+        )
+        settings = self.settings
+        return (
+            epsilon
+            + settings.deep_slip_penalty * deep_fraction
+            + settings.abs_off_penalty * longer
+            + settings.pitch_over_penalty * (kpis[:, :, K_PITCH_OVER] > 0.5)
+        )
+
+    def _deep_time(self, kpis: np.ndarray) -> np.ndarray:
+        """Time at deep slip (S, N): below -0.9 on snow and ice, below -0.5 on dry and wet."""
+        locked = self.deep_slip[:, None] <= LOCK_SLIP
+        return np.where(locked, kpis[:, :, K_LOCKED_TIME_S], kpis[:, :, K_NEAR_LOCK_TIME_S])
+
+    def aggregate(self, scores: np.ndarray) -> np.ndarray:
+        """Scores (S, N) over the scenarios by the robust mode: (N,)."""
+        mode = self.settings.robust
+        if mode == 'worst':
+            return scores.max(axis=0)
+        if mode == 'cvar':
+            tail = max(1, math.ceil(self.settings.cvar_fraction * scores.shape[0]))
+            return np.sort(scores, axis=0)[-tail:].mean(axis=0)
+        return scores.mean(axis=0)
+
+    def kpis(self, controller: ControllerParams) -> dict[str, float | int]:
+        """Report KPIs of one controller on this set: epsilon, deep slip, against ABS off."""
+        result = self.run([controller])
+        scores = self.scores(result)[:, 0]
+        kpis = result.kpis
+        epsilon = kpis[:, K_DISTANCE_M] / self.bound_m
+        deep = np.where(
+            self.deep_slip < -0.7, kpis[:, K_LOCKED_TIME_S], kpis[:, K_NEAR_LOCK_TIME_S]
+        )
+        ratio_off = kpis[:, K_DISTANCE_M] / self.abs_off_m
+        comparable = ~self.abs_off_pitched_over
+        return {
+            'scenarios': len(self.scenarios),
+            'fitness': float(self.aggregate(scores[:, None])[0]),
+            'epsilon_mean': float(epsilon.mean()),
+            'epsilon_worst': float(epsilon.max()),
+            'supply_bound_mean_m': float(self.bound_m.mean()),
+            'distance_mean_m': float(kpis[:, K_DISTANCE_M].mean()),
+            'abs_off_mean_m': float(self.abs_off_m.mean()),
+            'longer_than_abs_off': int(np.count_nonzero(comparable & (ratio_off > 1.0))),
+            'worst_vs_abs_off': float(ratio_off[comparable].max()) if comparable.any() else 0.0,
+            'deep_slip_fraction_mean': float(
+                (deep / np.maximum(kpis[:, K_END_TIME_S], 1e-3)).mean()
+            ),
+            'deep_slip_fraction_worst': float(
+                (deep / np.maximum(kpis[:, K_END_TIME_S], 1e-3)).max()
+            ),
+            'locked': int(np.count_nonzero(kpis[:, K_LOCKED] > 0.5)),
+            'pitch_over': int(np.count_nonzero(kpis[:, K_PITCH_OVER] > 0.5)),
+        }
 
 
 class CandidateFitness:
@@ -153,9 +374,10 @@ class CandidateFitness:
     Parameters
     ----------
     runner : BatchRunner
-    scenario : the surface's base scenario (its road seed and class are varied when robust)
+    scenario : the surface's base scenario (robust none: the only one scored)
     base_controller : CBM controller settings the genes are written into
     space, fitness : search space and fitness settings
+    train : the surface's training scenarios (robust modes)
     """
 
     def __init__(
@@ -165,46 +387,40 @@ class CandidateFitness:
         base_controller: ControllerParams,
         space: SearchSpace,
         fitness: FitnessSettings,
+        train: Sequence[Scenario] = (),
     ) -> None:
         self.runner = runner
         self.space = space
         self.settings = fitness
         self.base_controller = base_controller
-        classes = fitness.road_classes or (scenario.road_class,)
-        seeds = fitness.road_seeds if fitness.robust != 'none' else (scenario.seed,)
-        if fitness.robust == 'none':
-            classes = (scenario.road_class,)
-        self.scenarios = [
-            scenario.with_changes(road_class=road, seed=seed) for road in classes for seed in seeds
-        ]
+        self.scenario = scenario
         self.window_s = fitness.window_s if fitness.kind == 'window_distance' else 0.0
         abs_off = dataclasses.replace(base_controller, kind='none')
-        reference = runner.run(self.scenarios, [abs_off], window_s=self.window_s)
+        self.scorer: ScenarioScorer | None = None
+        if fitness.robust != 'none':
+            if not train:
+                raise ConfigError(f'robust {fitness.robust!r} needs training scenarios')
+            self.scorer = ScenarioScorer(runner, train, abs_off, fitness)
+        reference = runner.run([scenario], [abs_off], window_s=self.window_s)
         self.abs_off_distance_m = reference.braking_distance_m
-        self.last_results: list[BatchResult] = []
 
     def __call__(self, population: np.ndarray) -> np.ndarray:
         """Fitness (N,) of ``population`` (N, D); smaller is better."""
-        controllers = [with_gains(self.base_controller, self.space.gains(g)) for g in population]
-        per_scenario = np.empty((len(self.scenarios), len(controllers)))
-        self.last_results = []
-        for s, scenario in enumerate(self.scenarios):
-            result = self.runner.run(
-                [scenario],
-                controllers,
-                window_s=self.window_s,
-                lock_abort_s=self.settings.cut_locked_after_s or math.inf,
-                distance_cap_m=(
-                    self.settings.distance_cap_factor * self.abs_off_distance_m[s]
-                    if self.settings.distance_cap_factor > 0.0 and self.window_s == 0.0
-                    else math.inf
-                ),
-            )
-            self.last_results.append(result)
-            per_scenario[s] = self.score(result)
-        if self.settings.robust == 'worst':
-            return per_scenario.max(axis=0)
-        return per_scenario.mean(axis=0)
+        controllers = [self.space.controller(self.base_controller, g) for g in population]
+        if self.scorer is not None:
+            return self.scorer.aggregate(self.scorer.scores(self.scorer.run(controllers)))
+        result = self.runner.run(
+            [self.scenario],
+            controllers,
+            window_s=self.window_s,
+            lock_abort_s=self.settings.cut_locked_after_s or math.inf,
+            distance_cap_m=(
+                self.settings.distance_cap_factor * self.abs_off_distance_m[0]
+                if self.settings.distance_cap_factor > 0.0 and self.window_s == 0.0
+                else math.inf
+            ),
+        )
+        return self.score(result)
 
     def score(self, result: BatchResult) -> np.ndarray:
         """Penalised distance (N,) of one batch (see the module docstring)."""
@@ -242,7 +458,7 @@ def penalised_distance(
 
 @dataclass(frozen=True)
 class SurfaceTuning:
-    """Result of tuning one surface."""
+    """Result of tuning one surface (train and test KPIs: robust modes only)."""
 
     surface: str
     gains: dict[str, float]
@@ -251,6 +467,23 @@ class SurfaceTuning:
     abs_off_distance_m: float
     ga: GaResult
     elapsed_s: float
+    train_kpis: dict[str, float | int] = dataclasses.field(default_factory=dict)
+    test_kpis: dict[str, float | int] = dataclasses.field(default_factory=dict)
+    baseline_test_kpis: dict[str, float | int] = dataclasses.field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class GenerationProgress:
+    """One generation as reported: the GA's result and the best candidate's train/test KPIs."""
+
+    surface: str
+    result: GenerationResult
+    generations_total: int
+    elapsed_s: float
+    remaining_s: float  # expected, from the mean time per generation so far
+    train_fitness: float
+    test_fitness: float  # NaN when not robust (no test set)
+    test_kpis: dict[str, float | int]
 
 
 def tune_surface(
@@ -259,18 +492,57 @@ def tune_surface(
     runner: BatchRunner,
     base_controller: ControllerParams,
     scenario: Scenario,
-    on_generation: Callable[[GenerationResult], None] | None = None,
+    on_generation: Callable[[GenerationProgress], None] | None = None,
 ) -> SurfaceTuning:
-    """Run the GA for ``surface`` and re-run its best candidate once for its KPIs."""
+    """Run the GA for ``surface`` and re-run its best candidate once for its KPIs.
+
+    Robust: the fitness is scored on the surface's training scenarios; after every generation
+    the best candidate so far is also scored on the test scenarios (reported, never selected on).
+    """
     started = time.perf_counter()
     scenario = scenario.with_changes(surface=surface)
-    fitness = CandidateFitness(runner, scenario, base_controller, config.search, config.fitness)
+    robust = config.fitness.robust != 'none'
+    sets = scenario_sets(config.train, config.test, [surface], scenario) if robust else None
+    fitness = CandidateFitness(
+        runner,
+        scenario,
+        base_controller,
+        config.search,
+        config.fitness,
+        train=sets.train[surface] if sets else (),
+    )
+    abs_off = dataclasses.replace(base_controller, kind='none')
+    tester = ScenarioScorer(runner, sets.test[surface], abs_off, config.fitness) if sets else None
+
+    def controller(genes: np.ndarray) -> ControllerParams:
+        return config.search.controller(base_controller, genes)
+
+    def report(generation: GenerationResult) -> None:
+        test_kpis = tester.kpis(controller(generation.best_genes_so_far)) if tester else {}
+        elapsed = time.perf_counter() - started
+        total = config.ga.generations
+        if on_generation is not None:
+            on_generation(
+                GenerationProgress(
+                    surface=surface,
+                    result=generation,
+                    generations_total=total,
+                    elapsed_s=elapsed,
+                    remaining_s=elapsed / generation.generation * (total - generation.generation),
+                    train_fitness=generation.best_fitness_so_far,
+                    test_fitness=float(test_kpis.get('fitness', math.nan)),
+                    test_kpis=test_kpis,
+                )
+            )
+
     algorithm = GeneticAlgorithm(config.search.lower, config.search.upper, config.ga)
-    result = algorithm.run(fitness, on_generation)
+    result = algorithm.run(fitness, report)
     gains = config.search.gains(result.best_genes)
-    best = runner.run(
-        [scenario], [with_gains(base_controller, gains)], window_s=fitness.window_s
-    ).episode(0)
+    best_controller = config.search.controller(base_controller, result.best_genes)
+    best = runner.run([scenario], [best_controller], window_s=fitness.window_s).episode(0)
+    train_kpis = fitness.scorer.kpis(best_controller) if fitness.scorer else {}
+    test_kpis = tester.kpis(best_controller) if tester else {}
+    baseline = tester.kpis(base_controller) if tester else {}
     return SurfaceTuning(
         surface=surface,
         gains=gains,
@@ -279,6 +551,9 @@ def tune_surface(
         abs_off_distance_m=float(fitness.abs_off_distance_m[0]),
         ga=result,
         elapsed_s=time.perf_counter() - started,
+        train_kpis=train_kpis,
+        test_kpis=test_kpis,
+        baseline_test_kpis=baseline,
     )
 
 

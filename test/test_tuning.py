@@ -11,7 +11,12 @@ from ebike_abs_controller.controller import load_controller_settings
 from ebike_abs_controller.gain_table import load_gain_table
 from ebike_abs_tuner import simulate, tune
 from ebike_abs_tuner.batch_runner import BatchRunner, PlantModel
-from ebike_abs_tuner.tuning import CandidateFitness, load_tuning_config, tune_surface
+from ebike_abs_tuner.tuning import (
+    CandidateFitness,
+    load_tuning_config,
+    penalised_distance,
+    tune_surface,
+)
 
 
 @pytest.fixture(scope='module')
@@ -47,6 +52,16 @@ def test_short_ga_on_wet_beats_thesis_gains_without_locking(runner):
     assert result.episode['braking_distance_m'] < 1.1 * result.abs_off_distance_m
     history = result.ga.best_fitness_history
     assert np.all(np.diff(np.minimum.accumulate(history)) <= 0)
+
+
+def test_a_stop_that_pitches_over_is_penalised_like_a_lock(runner):
+    scenario = runner.model.simulation.default_scenario.with_changes(model='two_wheel')
+    off = load_controller_settings(surface='dry').controller_params('none')
+    episode = runner.run([scenario.with_changes(surface='dry')], [off]).episode(0)
+    settings = load_tuning_config().fitness
+    assert episode['pitch_over']
+    fitness = penalised_distance(episode, scenario.stop_speed_mps, settings, windowed=False)
+    assert fitness >= episode['braking_distance_m'] + settings.lock_penalty_m
 
 
 def test_same_seed_same_result_different_seed_differs(runner):

@@ -443,10 +443,14 @@ def penalised_distance(
     """Fitness of one episode's KPIs (batch runner or graph): distance plus penalties.
 
     ``episode`` has the keys of :meth:`BatchResult.episode` (braking_distance_m, locked, stopped,
-    cut_short, end_speed_mps, mean_decel_mps2).
+    cut_short, end_speed_mps, mean_decel_mps2, pitch_over). A stop that pitches the rider over
+    (two-wheel model; it may have reached the stop speed first, with the rear in the air) gets
+    ``lock_penalty_m`` like a locked wheel.
     """
     distance = float(episode['braking_distance_m'])
     penalty = settings.lock_penalty_m if episode['locked'] else 0.0
+    if episode.get('pitch_over', False):
+        penalty += settings.lock_penalty_m
     if not windowed and not episode['stopped']:
         if not episode.get('cut_short', False):
             decel = max(float(episode['mean_decel_mps2']), 0.1)

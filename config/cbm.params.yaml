@@ -5,10 +5,17 @@
 # and batch runs use the same controller. Every key below must be present. Units in key names.
 /**:
   ros__parameters:
-    # gains: from the surface's entry of the gain table (thesis table 3.4). Setting k1_mps2,
-    # k3_mps2 or release_delay_s here (or with -p) overrides that entry.
-    surface: dry                      # dry | wet | snow | ice (entries of the gain table)
-    gain_table_file: ''               # '' = installed config/cbm_gains.yaml
+    # bike: the bike controller (plausibility gate, edge-timing estimator, rear-wheel reference,
+    # friction estimate, gain schedule, CBM boundaries, slip safety net, lift-off protection);
+    # thesis: table 3.1 alone on the front wheel with a fixed surface (round 1 exactly)
+    mode: bike                        # bike | thesis
+    # auto: the gains follow the friction estimate between the gain-table entries (each tied to
+    # its surface's peak friction D of tyres.yaml). A surface name fixes that entry's gains
+    # (mode thesis needs one). Setting k1_mps2, k3_mps2 or release_delay_s here (or with -p)
+    # overrides the table.
+    surface: auto                     # auto | dry | wet | snow | ice (entries of the gain table)
+    gain_table_file: ''               # '' = installed config/cbm_gains.yaml (mode bike)
+    thesis_gain_table_file: ''        # '' = installed config/cbm_gains_round1.yaml (mode thesis)
     # boundaries of table 3.1: one P, any R (a release ends when any selected R holds)
     p_boundary: P1                    # P1 | P2 | P3 (thesis: P1)
     r_boundaries: [R2, R3]            # from R1..R5 (thesis: R2 or R3)
@@ -22,8 +29,53 @@
     # larger: passive sooner after a lock-up, smaller: active longer after a genuine stop
     reference_decel_mps2: 12.0
     evaluation_period_s: 0.0          # evaluate the boundaries at most this often (0: every sample)
-    estimator_window_samples: 5       # least-squares window, lag (M-1)/2 samples; tone wheel: ~21
-    # wheel_radius_m: default vehicle.wheel_radius_m of config/bike.yaml
+    estimator_window_samples: 5       # mode thesis: least-squares window, lag (M-1)/2 samples
+    # wheel_radius_m, rear_wheel_radius_m: default from config/bike.yaml
+    # --- mode bike -----------------------------------------------------------------------------
+    # plausibility gate (issue 14): a sample whose rim speed differs from the last accepted one
+    # by more than max_rim_accel x elapsed + tolerance, or exceeds max_speed, is rejected and
+    # never reaches the estimate; implausible for fault_after_s: fault (APPLY), cleared after
+    # recovery_s plausible. A locking wheel decelerates at 100-300 m/s^2 at the rim; this bike's
+    # wheel at most ~950 m/s^2 (brake torque at 70 bar on ice), spin-up at most ~950 m/s^2 (dry)
+    plausibility_max_rim_accel_mps2: 1500.0
+    plausibility_max_speed_mps: 40.0  # 144 km/h
+    plausibility_tolerance_mps: 0.05
+    plausibility_fault_after_s: 0.02
+    plausibility_recovery_s: 0.01
+    # edge-timing estimator: a line fitted to the tooth-edge measurements of the last window
+    edge_window_s: 0.02               # tone wheel (lag about half of it + half a tooth period)
+    ideal_window_s: 0.004             # ideal sensor: samples of this window (lag 2 ms)
+    edge_min_points: 3                # at least this many edges, however old (low speed)
+    edge_consistency_fraction: 0.03   # an edge off the line by more than this fraction ...
+    edge_consistency_accel_mps2: 100.0  # ... plus this rim acceleration x period is held back
+    edge_overdue_factor: 2.5          # periods without an edge before pitch/tau enters the fit
+    # reference speed: the rear wheel; without it the bound of reference_decel_mps2 above
+    decel_filter_s: 0.01              # low-pass of the bike deceleration
+    grip_fraction: 0.95               # front-only: the front wheel grips above this x v_ref
+    # friction estimate mu = a / (g lambda + a h_G / L) (table 2.3); schedules the gains
+    friction_initial: 0.82            # before the first release (the wet entry)
+    friction_min: 0.05
+    friction_max: 1.0
+    friction_runaway_margin: 1.05     # at a run-away: this x the largest mu of the last peak_hold
+    friction_peak_hold_s: 0.05
+    friction_probe_delay_s: 0.1       # no run-away for this long: the estimate probes upward ...
+    friction_probe_rate_per_s: 0.5    # ... at this rate
+    # slip safety net (rear reference only): slip below slip for time_s -> RELEASE until above
+    # recover_slip and at least min_release_s
+    slip_safety_net: true
+    slip_safety_net_slip: -0.35
+    slip_safety_net_time_s: 0.015
+    slip_safety_net_recover_slip: -0.15
+    slip_safety_net_min_release_s: 0.01
+    # lift-off protection (issue 11; rear reference only): bike deceleration against the pitch
+    # limit g (1 - lambda) L / h_G = 7.35 m/s^2: HOLD at hold_fraction of it, RELEASE at
+    # release_fraction; a rear wheel decelerating rear_drop_mps2 less than the bike near the
+    # limit (lifting) releases for release_s. false: no limit (expert mode)
+    lift_off_protection: true
+    lift_off_hold_fraction: 0.9
+    lift_off_release_fraction: 1.0
+    lift_off_rear_drop_mps2: 4.0
+    lift_off_release_s: 0.03
     # reference controllers (reference_controller node, batch runner's bangbang/oracle; they read
     # the plant's true slip, simulation only)
     tyre_table_file: ''               # '' = installed config/tyres.yaml (oracle: the force peak)
@@ -31,6 +83,7 @@
     oracle_band: 0.01                 # oracle HOLD band half-width around the peak slip
     # fail-safe (node only): APPLY while the wheel-speed stream is faulty
     sensor_timeout_s: 0.05            # no valid sample for longer than this: fault
+    rear_timeout_s: 0.05              # no rear sample for this long: front-only (rear absent)
     fault_recovery_samples: 5         # consecutive valid samples that clear a fault
     status_rate_hz: 50.0              # /abs/status and /diagnostics (read-only)
     # deadline watch (node only, read-only): latency from a sample's stamp to its command

@@ -177,9 +177,14 @@ def estimator_update(i, state, time_s, omega_radps, valid, params):
 
     With one sample in the window the acceleration is 0; with two, a finite difference (jerk 0).
     """
+    estimator_update_row(state[i], time_s, omega_radps, valid, params)
+
+
+@njit
+def estimator_update_row(row, time_s, omega_radps, valid, params):
+    """:func:`estimator_update` on one episode's state row (ESTIMATOR_STATE_COUNT,)."""
     if not valid:
         return
-    row = state[i]
     head = int(row[E_HEAD])
     row[E_TIMES + head] = time_s
     row[E_SPEEDS + head] = omega_radps

@@ -220,6 +220,16 @@ def initial_cbm_state(count: int) -> np.ndarray:
 
 
 @njit
+def reset_cbm_row(row):
+    """One episode's state row back to :func:`initial_cbm_state` (PASSIVE, nothing evaluated)."""
+    row[:] = 0.0
+    row[B_PHASE] = PHASE_PASSIVE
+    row[B_COMMAND] = COMMAND_APPLY
+    row[B_LAST_EVALUATION_S] = -np.inf
+    row[B_REFERENCE_TIME_S] = -np.inf
+
+
+@njit
 def update_reference_speed(row, time_s, omega_hat, params):
     """Update the reference speed ``v_ref`` of the passive check (see the module docstring).
 
@@ -311,7 +321,12 @@ def cbm_update(i, state, time_s, omega_hat, omega_dot, omega_ddot, params):
     int
         COMMAND_APPLY, COMMAND_HOLD or COMMAND_RELEASE.
     """
-    row = state[i]
+    return cbm_update_row(state[i], time_s, omega_hat, omega_dot, omega_ddot, params)
+
+
+@njit
+def cbm_update_row(row, time_s, omega_hat, omega_dot, omega_ddot, params):
+    """:func:`cbm_update` on one episode's state row (CBM_STATE_COUNT,)."""
     reference_mps = update_reference_speed(row, time_s, omega_hat, params)
     period = params[BP_EVALUATION_PERIOD_S]
     if period > 0.0 and time_s - row[B_LAST_EVALUATION_S] + _TIME_EPS_S < period:

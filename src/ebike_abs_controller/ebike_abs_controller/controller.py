@@ -1,42 +1,55 @@
 """One controller step for every controller kind: the kernel the batch runner and the nodes call.
 
-:func:`controller_step` takes one wheel-speed sample of episode ``i``, updates the acceleration
-estimate (:mod:`~ebike_abs_controller.acceleration_estimator`) and returns the valve command of the
-selected controller: ``none`` (ABS off: APPLY), ``cbm`` (:mod:`~ebike_abs_controller.cbm`, thesis
-section 3.1.1), ``bangbang`` (eq. 2.17) or ``oracle`` (:mod:`~ebike_abs_controller.baselines`; both
-read the true slip). The batch runner calls it from inside its jitted loop over N episodes, a node
-through :class:`Controller` (N = 1): the same compiled code.
+:func:`controller_step` takes one wheel-speed sample per wheel of episode ``i`` and returns the
+valve command of the selected controller. The batch runner calls it from inside its jitted loop
+over N episodes, a node through :class:`Controller` (N = 1): the same compiled code.
 
-Parameter vector (shape (CONTROLLER_PARAM_COUNT,), :meth:`ControllerParams.as_array`)::
+Kinds (``ControllerParams.kind``) and modes:
 
-    [CP_KIND]                          kind index into KINDS (0 none, 1 cbm, 2 bangbang, 3 oracle)
-    [CP_ESTIMATOR : CP_CBM]            EstimatorParams.as_array()  (indices EP_*)
-    [CP_CBM : CP_BASELINE]             CbmParams.as_array()        (indices BP_*)
-    [CP_BASELINE : CONTROLLER_PARAM_COUNT]  BaselineParams.as_array()  (indices LP_*)
+``cbm`` with ``mode: bike`` (the default): the bike controller, one pipeline per sample, each
+    stage a core of its own module:
 
-State (shape (N, CONTROLLER_STATE_COUNT), :func:`initial_controller_state`)::
+    1. plausibility gate of each wheel's sample (:mod:`~ebike_abs_controller.plausibility_gate`):
+       a glitch never reaches the estimate, a persisting one is a fault (APPLY);
+    2. speed and acceleration of each wheel from its tooth-edge timing
+       (:mod:`~ebike_abs_controller.edge_timing_estimator`; ideal samples directly);
+    3. reference speed (the rear wheel when its stream is present and plausible, else the
+       front-only bound), slip estimate and bike deceleration
+       (:mod:`~ebike_abs_controller.reference_speed`);
+    4. CBM gains scheduled on the friction estimate of the previous sample
+       (:mod:`~ebike_abs_controller.gain_schedule`; an explicit surface fixes them);
+    5. the CBM boundaries of table 3.1 (:mod:`~ebike_abs_controller.cbm`), then the slip safety
+       net and the lift-off protection (:mod:`~ebike_abs_controller.brake_supervisor`); below
+       ``min_active_speed_mps`` of the reference speed: passive (APPLY);
+    6. the friction estimate (:mod:`~ebike_abs_controller.friction_estimator`), told whether a
+       release started (the front wheel ran away).
+``cbm`` with ``mode: thesis``: table 3.1 alone on the front wheel (thesis section 3.1.1) with a
+    fixed surface's gains and round 1's least-squares estimator
+    (:mod:`~ebike_abs_controller.acceleration_estimator`): round 1 exactly.
+``none`` (ABS off: APPLY), ``bangbang`` (eq. 2.17) and ``oracle``
+    (:mod:`~ebike_abs_controller.baselines`; both read the true slip, simulation only).
 
-    [:, K_ESTIMATOR : K_CBM]           estimator state (columns E_*)
-    [:, K_CBM : K_PHASE]               CBM state (columns B_*)
-    [:, K_PHASE]                       phase (AbsStatus PHASE_*; PASSIVE for kind none)
-    [:, K_COMMAND]                     last command
-    [:, K_RELEASE_COUNT]               commands that switched to RELEASE (= RELEASE phases entered)
+Parameters and state are numpy structured arrays: a 0-d record of
+:data:`CONTROLLER_PARAMS_DTYPE` (:meth:`ControllerParams.as_array`; stacked to (N,) for a batch)
+and an (N,) array of :data:`CONTROLLER_STATE_DTYPE` (:func:`initial_controller_state`), each
+stage's fields a nested record of that stage's module. The table-3.1 cores keep their float
+vectors (fields ``estimator``/``cbm`` and ``thesis_estimator``/``thesis_cbm``), so thesis mode
+runs the very code of round 1.
 
 The settings of a controller (the ``cbm`` node's ROS parameters) are a flat
-:class:`ControllerSettings`; :meth:`ControllerSettings.controller_params` resolves the surface's
-gains (``config/cbm_gains.yaml``), the wheel radius (``config/bike.yaml``) and the tyre's peak slip
-(``config/tyres.yaml``) into :class:`ControllerParams`. Their values have one home,
-``config/cbm.params.yaml``: :func:`load_controller_settings` reads it for the batch runner and the
-nodes declare their parameters with its values, so :class:`ControllerSettings` holds ranges and
-types only (no default values besides "unset").
+:class:`ControllerSettings`; :meth:`ControllerSettings.controller_params` resolves the gain table
+(``config/cbm_gains.yaml`` for the bike, ``config/cbm_gains_round1.yaml`` for the thesis mode),
+the bike geometry and wheel radii (``config/bike.yaml``) and the tyres (``config/tyres.yaml``)
+into :class:`ControllerParams`. Their values have one home, ``config/cbm.params.yaml``:
+:func:`load_controller_settings` reads it for the batch runner and the nodes declare their
+parameters with its values, so :class:`ControllerSettings` holds ranges and types only.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -52,7 +65,7 @@ from ebike_abs_controller.acceleration_estimator import (
     ESTIMATOR_STATE_COUNT,
     MAX_WINDOW_SAMPLES,
     EstimatorParams,
-    estimator_update,
+    estimator_update_row,
     initial_estimator_state,
 )
 from ebike_abs_controller.baselines import (
@@ -62,110 +75,244 @@ from ebike_abs_controller.baselines import (
     oracle_command,
 )
 from ebike_abs_controller.bike_parameters import load_bike_params
+from ebike_abs_controller.brake_supervisor import (
+    CAUSE_NONE,
+    CAUSE_P_BOUNDARY,
+    SUPERVISOR_PARAMS_DTYPE,
+    SUPERVISOR_STATE_DTYPE,
+    SupervisorParams,
+    initial_supervisor_state,
+    pitch_limit_mps2,
+    reset_supervisor,
+    supervise,
+)
 from ebike_abs_controller.cbm import (
     B_PHASE,
     B_REFERENCE_SPEED_MPS,
+    B_RELEASE_COUNT,
+    BP_K1_MPS2,
+    BP_K3_MPS2,
+    BP_MIN_ACTIVE_SPEED_MPS,
+    BP_RELEASE_DELAY_S,
     CBM_PARAM_COUNT,
     CBM_STATE_COUNT,
     CbmParams,
-    cbm_update,
+    cbm_update_row,
     initial_cbm_state,
+    reset_cbm_row,
 )
 from ebike_abs_controller.commands import (
     COMMAND_APPLY,
     COMMAND_HOLD,
     COMMAND_RELEASE,
     PHASE_APPLY,
+    PHASE_FAULT,
     PHASE_HOLD,
     PHASE_PASSIVE,
     PHASE_RELEASE,
 )
 from ebike_abs_controller.config import ConfigError, bounded, config_path, from_mapping, load_yaml
 from ebike_abs_controller.deadline_monitor import DeadlineSettings
+from ebike_abs_controller.edge_timing_estimator import (
+    EDGE_PARAMS_DTYPE,
+    EDGE_STATE_DTYPE,
+    EdgeEstimatorParams,
+    reset_estimate,
+    update_estimate,
+)
+from ebike_abs_controller.friction_estimator import (
+    FRICTION_PARAMS_DTYPE,
+    FRICTION_STATE_DTYPE,
+    FrictionParams,
+    update_friction,
+)
+from ebike_abs_controller.gain_schedule import (
+    SCHEDULE_PARAMS_DTYPE,
+    nearest_entry,
+    schedule_entries,
+    schedule_record,
+    scheduled_gains,
+)
 from ebike_abs_controller.gain_table import (
     PACKAGE,
+    SurfaceGains,
     check_fields,
     gains_for_surface,
     load_gain_table,
 )
 from ebike_abs_controller.hot_path import HotPathSettings
 from ebike_abs_controller.jit import njit
+from ebike_abs_controller.plausibility_gate import (
+    GATE_PARAMS_DTYPE,
+    GATE_STATE_DTYPE,
+    SAMPLE_ACCEPTED,
+    GateParams,
+    gate_sample,
+    reset_gate,
+)
+from ebike_abs_controller.reference_speed import (
+    REFERENCE_PARAMS_DTYPE,
+    REFERENCE_STATE_DTYPE,
+    ReferenceParams,
+    update_reference,
+)
 from ebike_abs_controller.tyre import load_tyre_table, tyre_for_surface
 from ebike_abs_controller.wheel_sample import empty_samples
 
 KINDS = ('none', 'cbm', 'bangbang', 'oracle')
+MODES = ('bike', 'thesis')
+AUTO_SURFACE = 'auto'
 KIND_NONE = 0
-KIND_CBM = 1
+KIND_CBM = 1  # thesis mode: table 3.1 alone
 KIND_BANGBANG = 2
 KIND_ORACLE = 3
-
-# parameter vector layout
-CP_KIND = 0
-CP_ESTIMATOR = 1
-CP_CBM = CP_ESTIMATOR + ESTIMATOR_PARAM_COUNT
-CP_BASELINE = CP_CBM + CBM_PARAM_COUNT
-CONTROLLER_PARAM_COUNT = CP_BASELINE + BASELINE_PARAM_COUNT
-
-# state layout
-K_ESTIMATOR = 0
-K_CBM = ESTIMATOR_STATE_COUNT
-K_PHASE = K_CBM + CBM_STATE_COUNT
-K_COMMAND = K_PHASE + 1
-K_RELEASE_COUNT = K_PHASE + 2
-CONTROLLER_STATE_COUNT = K_PHASE + 3
+KIND_BIKE = 4  # cbm in bike mode: the whole pipeline
 
 # the gains of the gain table (thesis table 3.4), overridable one by one
 GAIN_NAMES = ('k1_mps2', 'k3_mps2', 'release_delay_s')
 # the controller nodes' ROS parameters file: every default of ControllerSettings and the nodes
 CONTROLLER_PARAMS_FILE = 'cbm.params.yaml'
+ROUND1_GAIN_TABLE = 'cbm_gains_round1.yaml'
 # keys of config/cbm.params.yaml that configure the node around the controller, not the controller
 NODE_SETTINGS = (
     'sensor_timeout_s',
     'fault_recovery_samples',
     'status_rate_hz',
     'use_sim_time',
+    'rear_timeout_s',
     *(field.name for field in dataclasses.fields(DeadlineSettings)),
     *(field.name for field in dataclasses.fields(HotPathSettings)),
+)
+# a tone-wheel sample whose speed is not pitch / max(period, time since the edge) within this
+# fraction (plus 0.01 rad/s) contradicts itself
+SELF_CONSISTENCY_FRACTION = 0.01
+# the rear wheel, unbraked, turns at least this fraction of the front wheel's rim speed (less than
+# 1 m/s below it): otherwise its stream does not describe the bike and the front-only bound is used
+REAR_PLAUSIBLE_FRACTION = 0.8
+
+CONTROLLER_PARAMS_DTYPE = np.dtype(
+    [
+        ('kind', np.int64),
+        ('estimator', np.float64, (ESTIMATOR_PARAM_COUNT,)),
+        ('cbm', np.float64, (CBM_PARAM_COUNT,)),
+        ('baseline', np.float64, (BASELINE_PARAM_COUNT,)),
+        ('front_radius_m', np.float64),
+        ('rear_radius_m', np.float64),
+        ('gate', GATE_PARAMS_DTYPE),
+        ('edge', EDGE_PARAMS_DTYPE),
+        ('reference', REFERENCE_PARAMS_DTYPE),
+        ('friction', FRICTION_PARAMS_DTYPE),
+        ('schedule', SCHEDULE_PARAMS_DTYPE),
+        ('supervisor', SUPERVISOR_PARAMS_DTYPE),
+    ]
+)
+
+CONTROLLER_STATE_DTYPE = np.dtype(
+    [
+        ('thesis_estimator', np.float64, (ESTIMATOR_STATE_COUNT,)),  # round 1's estimator
+        ('thesis_cbm', np.float64, (CBM_STATE_COUNT,)),  # the table-3.1 state machine
+        ('working_cbm', np.float64, (CBM_PARAM_COUNT,)),  # bike: CBM parameters with scheduled gains
+        ('front_gate', GATE_STATE_DTYPE),
+        ('rear_gate', GATE_STATE_DTYPE),
+        ('front', EDGE_STATE_DTYPE),
+        ('rear', EDGE_STATE_DTYPE),
+        ('reference', REFERENCE_STATE_DTYPE),
+        ('friction', FRICTION_STATE_DTYPE),
+        ('supervisor', SUPERVISOR_STATE_DTYPE),
+        ('rear_ok', np.bool_),  # the reference came from the rear wheel at the last sample
+        ('phase', np.int64),  # AbsStatus PHASE_* (PASSIVE for kind none)
+        ('command', np.int64),  # last command
+        ('release_count', np.int64),  # commands that switched to RELEASE
+        ('release_cause', np.int64),  # cause of the last switch to RELEASE (RELEASE_CAUSE_*)
+        ('cause', np.int64),  # cause of the current command
+    ]
 )
 
 
 @dataclass(frozen=True)
+class BikePipeline:
+    """Settings of the bike pipeline's stages (``mode: bike``); see the stage modules."""
+
+    gate: GateParams
+    edge: EdgeEstimatorParams
+    reference: ReferenceParams
+    friction: FrictionParams
+    supervisor: SupervisorParams
+    schedule: np.ndarray = field(repr=False)  # 0-d SCHEDULE_PARAMS_DTYPE record
+    entries: tuple[tuple[str, float, SurfaceGains], ...] = ()  # the schedule's entries
+    rear_radius_m: float = 0.0
+
+
+@dataclass(frozen=True)
 class ControllerParams:
-    """Resolved settings of one controller; :meth:`as_array` gives the kernel's vector."""
+    """Resolved settings of one controller; :meth:`as_array` gives the kernel's record.
+
+    ``mode`` matters for ``kind`` cbm only; ``bike`` must then be given (the pipeline).
+    """
 
     kind: str
     estimator: EstimatorParams
     cbm: CbmParams
     baseline: BaselineParams
+    mode: str = 'thesis'
+    bike: BikePipeline | None = None
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
             raise ConfigError(f'controller kind {self.kind!r} is not one of {list(KINDS)}')
+        if self.mode not in MODES:
+            raise ConfigError(f'controller mode {self.mode!r} is not one of {list(MODES)}')
+        if self.kind == 'cbm' and self.mode == 'bike' and self.bike is None:
+            raise ConfigError('mode bike needs the bike pipeline settings')
+
+    @property
+    def kind_index(self) -> int:
+        """Kind as the kernel sees it (KIND_*)."""
+        if self.kind == 'cbm' and self.mode == 'bike':
+            return KIND_BIKE
+        return KINDS.index(self.kind)
 
     def as_array(self) -> np.ndarray:
-        """Parameter vector of shape (CONTROLLER_PARAM_COUNT,) for :func:`controller_step`."""
-        values = np.zeros(CONTROLLER_PARAM_COUNT)
-        values[CP_KIND] = KINDS.index(self.kind)
-        values[CP_ESTIMATOR:CP_CBM] = self.estimator.as_array()
-        values[CP_CBM:CP_BASELINE] = self.cbm.as_array()
-        values[CP_BASELINE:] = self.baseline.as_array()
+        """0-d record of CONTROLLER_PARAMS_DTYPE for :func:`controller_step`."""
+        values = np.zeros((), dtype=CONTROLLER_PARAMS_DTYPE)
+        values['kind'] = self.kind_index
+        values['estimator'] = self.estimator.as_array()
+        values['cbm'] = self.cbm.as_array()
+        values['baseline'] = self.baseline.as_array()
+        values['front_radius_m'] = self.cbm.wheel_radius_m
+        values['rear_radius_m'] = self.cbm.wheel_radius_m
+        if self.bike is not None:
+            values['rear_radius_m'] = self.bike.rear_radius_m or self.cbm.wheel_radius_m
+            values['gate'] = self.bike.gate.record()
+            values['edge'] = self.bike.edge.record()
+            values['reference'] = self.bike.reference.record()
+            values['friction'] = self.bike.friction.record()
+            values['schedule'] = self.bike.schedule
+            values['supervisor'] = self.bike.supervisor.record()
         return values
+
+    def surface_name(self, friction_estimate: float) -> str:
+        """Gain-table entry in use: the fixed surface, or the one the schedule is nearest to."""
+        if self.bike is None or not bool(self.bike.schedule['auto']):
+            return ''
+        return nearest_entry(list(self.bike.entries), friction_estimate)
 
 
 @dataclass(frozen=True, kw_only=True)
 class ControllerSettings:
-    """Flat controller settings: the controller nodes' parameters (thesis table 3.1 boundaries).
+    """Flat controller settings: the controller nodes' parameters.
 
     Every field without a default must be given; the values are those of
     ``config/cbm.params.yaml`` (:func:`load_controller_settings`), where each one is explained.
     Gains left ``None`` come from the ``surface`` entry of the gain table (table 3.4);
-    ``wheel_radius_m`` left ``None`` comes from ``config/bike.yaml``. Empty file names mean the
-    installed files. Ranges are those of :class:`CbmParams`, :class:`EstimatorParams`,
-    :class:`BaselineParams`.
+    ``wheel_radius_m`` and ``rear_wheel_radius_m`` left ``None`` come from ``config/bike.yaml``.
+    Empty file names mean the installed files.
     """
 
+    mode: str
     surface: str
     gain_table_file: str
+    thesis_gain_table_file: str
     tyre_table_file: str
     k2_per_s: float = bounded(0.0, 1000.0, strict_min=True)
     k5_mps2: float = bounded(-1000.0, 1000.0)
@@ -178,37 +325,123 @@ class ControllerSettings:
     estimator_window_samples: int = bounded(3, MAX_WINDOW_SAMPLES)
     reference_slip: float = bounded(-1.0, 0.0)
     oracle_band: float = bounded(0.0, 0.5)
+    # bike pipeline: plausibility gate
+    plausibility_max_rim_accel_mps2: float = bounded(10.0, 1e5)
+    plausibility_max_speed_mps: float = bounded(1.0, 200.0)
+    plausibility_tolerance_mps: float = bounded(0.0, 10.0)
+    plausibility_fault_after_s: float = bounded(0.0, 10.0, strict_min=True)
+    plausibility_recovery_s: float = bounded(0.0, 10.0)
+    # edge-timing estimator
+    edge_window_s: float = bounded(0.0, 0.5, strict_min=True)
+    ideal_window_s: float = bounded(0.0, 0.5, strict_min=True)
+    edge_min_points: int = bounded(2, 32)
+    edge_consistency_fraction: float = bounded(0.0, 1.0)
+    edge_consistency_accel_mps2: float = bounded(0.0, 1e4)
+    edge_overdue_factor: float = bounded(1.0, 100.0)
+    # reference speed
+    decel_filter_s: float = bounded(0.0, 1.0)
+    grip_fraction: float = bounded(0.0, 1.0)
+    # friction estimate
+    friction_initial: float = bounded(0.0, 2.0, strict_min=True)
+    friction_min: float = bounded(0.0, 2.0, strict_min=True)
+    friction_max: float = bounded(0.0, 2.0, strict_min=True)
+    friction_runaway_margin: float = bounded(0.5, 2.0)
+    friction_peak_hold_s: float = bounded(0.0, 1.0)
+    friction_probe_delay_s: float = bounded(0.0, 10.0)
+    friction_probe_rate_per_s: float = bounded(0.0, 100.0)
+    # slip safety net and lift-off protection
+    slip_safety_net: bool
+    slip_safety_net_slip: float = bounded(-1.0, 0.0)
+    slip_safety_net_time_s: float = bounded(0.0, 1.0)
+    slip_safety_net_recover_slip: float = bounded(-1.0, 0.0)
+    slip_safety_net_min_release_s: float = bounded(0.0, 1.0)
+    lift_off_protection: bool
+    lift_off_hold_fraction: float = bounded(0.0, 2.0)
+    lift_off_release_fraction: float = bounded(0.0, 2.0)
+    lift_off_rear_drop_mps2: float = bounded(0.0, 100.0)
+    lift_off_release_s: float = bounded(0.0, 1.0)
     k1_mps2: float | None = None
     k3_mps2: float | None = None
     release_delay_s: float | None = None
     wheel_radius_m: float | None = None
+    rear_wheel_radius_m: float | None = None
 
     def __post_init__(self) -> None:
         check_fields(self, 'controller settings')
-        for name in ('surface', 'gain_table_file', 'tyre_table_file', 'p_boundary'):
+        for name in (
+            'mode',
+            'surface',
+            'gain_table_file',
+            'thesis_gain_table_file',
+            'tyre_table_file',
+            'p_boundary',
+        ):
             if not isinstance(getattr(self, name), str):
                 raise ConfigError(f'{name}: expected a string, got {getattr(self, name)!r}')
+        for name in ('slip_safety_net', 'lift_off_protection'):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(f'{name}: expected true/false, got {getattr(self, name)!r}')
+        if self.mode not in MODES:
+            raise ConfigError(f'mode {self.mode!r} is not one of {list(MODES)}')
         if isinstance(self.r_boundaries, (list, tuple)):
             object.__setattr__(self, 'r_boundaries', tuple(self.r_boundaries))
+        if not self.friction_min <= self.friction_initial <= self.friction_max:
+            raise ConfigError(
+                f'friction_initial {self.friction_initial} must lie within [friction_min '
+                f'{self.friction_min}, friction_max {self.friction_max}]'
+            )
+
+    @property
+    def surface_auto(self) -> bool:
+        """The surface is not given: the bike schedules its gains (``surface: auto``)."""
+        return self.surface == AUTO_SURFACE
+
+    def _gain_table(self, mode: str) -> dict[str, SurfaceGains]:
+        if mode == 'thesis':
+            return load_gain_table(
+                self.thesis_gain_table_file or config_path(PACKAGE, ROUND1_GAIN_TABLE)
+            )
+        return load_gain_table(self.gain_table_file or None)
 
     def controller_params(self, kind: str) -> ControllerParams:
-        """Resolve gains, wheel radius and peak slip into :class:`ControllerParams`.
+        """Resolve gains, radii, geometry and tyres into :class:`ControllerParams`.
 
-        Raises :class:`ConfigError` for an unknown surface or kind, or an invalid value.
+        Raises :class:`ConfigError` for an unknown surface or kind, ``surface: auto`` where a
+        fixed surface is needed (thesis mode, the oracle), or an invalid value.
         """
+        mode = self.mode
+        auto = self.surface_auto
+        if auto and (kind == 'oracle' or (kind == 'cbm' and mode == 'thesis')):
+            what = 'the oracle' if kind == 'oracle' else 'mode thesis'
+            raise ConfigError(f'{what} needs a surface (surface: dry, wet, snow or ice), not auto')
+        table = self._gain_table(mode)
+        tyres = load_tyre_table(self.tyre_table_file or None)
         gains = {name: getattr(self, name) for name in GAIN_NAMES}
         if None in gains.values():
-            entry = gains_for_surface(self.surface, load_gain_table(self.gain_table_file or None))
+            if auto:
+                entries = schedule_entries(table, tyres)
+                # the entry the schedule starts from: nearest to the initial friction estimate
+                entry = gains_for_surface(
+                    nearest_entry(entries, self.friction_initial), table
+                )
+            else:
+                entry = gains_for_surface(self.surface, table)
             gains = {
                 name: getattr(entry, name) if value is None else value
                 for name, value in gains.items()
             }
-        radius_m = self.wheel_radius_m
-        if radius_m is None:
-            radius_m = load_bike_params().vehicle.wheel_radius_m
-        tyres = load_tyre_table(self.tyre_table_file or None)
+        bike_params = load_bike_params()
+        vehicle = bike_params.vehicle
+        radius_m = self.wheel_radius_m if self.wheel_radius_m is not None else vehicle.wheel_radius_m
+        rear_radius_m = self.rear_wheel_radius_m
+        if rear_radius_m is None:
+            rear_radius_m = getattr(vehicle, 'rear_wheel_radius_m', radius_m)
+        # the baselines' tyre (the oracle's peak slip): the surface's, with auto the initial one
+        tyre_surface = self.surface
+        if auto:
+            tyre_surface = nearest_entry(schedule_entries(table, tyres), self.friction_initial)
         baseline = BaselineParams.for_tyre(
-            tyre_for_surface(self.surface, tyres), self.reference_slip, self.oracle_band
+            tyre_for_surface(tyre_surface, tyres), self.reference_slip, self.oracle_band
         )
         cbm = CbmParams(
             **gains,
@@ -223,7 +456,76 @@ class ControllerSettings:
             r_boundaries=self.r_boundaries,
         )
         estimator = EstimatorParams(window_samples=self.estimator_window_samples)
-        return ControllerParams(kind=kind, estimator=estimator, cbm=cbm, baseline=baseline)
+        bike = None
+        if mode == 'bike':
+            bike = self._bike_pipeline(table, tyres, auto, vehicle, rear_radius_m)
+        return ControllerParams(
+            kind=kind, estimator=estimator, cbm=cbm, baseline=baseline, mode=mode, bike=bike
+        )
+
+    def _bike_pipeline(self, table, tyres, auto, vehicle, rear_radius_m) -> BikePipeline:
+        gate = GateParams(
+            max_rim_accel_mps2=self.plausibility_max_rim_accel_mps2,
+            max_speed_mps=self.plausibility_max_speed_mps,
+            tolerance_mps=self.plausibility_tolerance_mps,
+            fault_after_s=self.plausibility_fault_after_s,
+            recovery_s=self.plausibility_recovery_s,
+        )
+        edge = EdgeEstimatorParams(
+            window_s=self.edge_window_s,
+            ideal_window_s=self.ideal_window_s,
+            min_points=self.edge_min_points,
+            consistency_fraction=self.edge_consistency_fraction,
+            consistency_accel_mps2=self.edge_consistency_accel_mps2,
+            overdue_factor=self.edge_overdue_factor,
+        )
+        reference = ReferenceParams(
+            fallback_decel_mps2=self.reference_decel_mps2,
+            decel_filter_s=self.decel_filter_s,
+            grip_fraction=self.grip_fraction,
+        )
+        friction = FrictionParams(
+            gravity_mps2=vehicle.gravity_mps2,
+            front_weight_fraction=vehicle.front_weight_fraction,
+            cog_height_m=vehicle.cog_height_m,
+            wheelbase_m=vehicle.wheelbase_m,
+            initial_mu=self.friction_initial,
+            mu_min=self.friction_min,
+            mu_max=self.friction_max,
+            runaway_margin=self.friction_runaway_margin,
+            peak_hold_s=self.friction_peak_hold_s,
+            probe_delay_s=self.friction_probe_delay_s,
+            probe_rate_per_s=self.friction_probe_rate_per_s,
+        )
+        supervisor = SupervisorParams(
+            net_enabled=self.slip_safety_net,
+            net_slip=self.slip_safety_net_slip,
+            net_time_s=self.slip_safety_net_time_s,
+            net_recover_slip=self.slip_safety_net_recover_slip,
+            net_min_release_s=self.slip_safety_net_min_release_s,
+            lift_enabled=self.lift_off_protection,
+            pitch_limit_mps2=pitch_limit_mps2(
+                vehicle.gravity_mps2,
+                vehicle.front_weight_fraction,
+                vehicle.cog_height_m,
+                vehicle.wheelbase_m,
+            ),
+            hold_fraction=self.lift_off_hold_fraction,
+            release_fraction=self.lift_off_release_fraction,
+            rear_drop_mps2=self.lift_off_rear_drop_mps2,
+            lift_release_s=self.lift_off_release_s,
+        )
+        schedule_auto = auto and all(getattr(self, name) is None for name in GAIN_NAMES)
+        return BikePipeline(
+            gate=gate,
+            edge=edge,
+            reference=reference,
+            friction=friction,
+            supervisor=supervisor,
+            schedule=schedule_record(table, tyres, schedule_auto),
+            entries=tuple(schedule_entries(table, tyres)),
+            rear_radius_m=float(rear_radius_m),
+        )
 
 
 def controller_params_path() -> Path:
@@ -282,13 +584,136 @@ def load_controller_settings(
 
 
 def initial_controller_state(n: int) -> np.ndarray:
-    """Controller state of shape (n, CONTROLLER_STATE_COUNT): nothing measured, APPLY."""
-    state = np.zeros((n, CONTROLLER_STATE_COUNT))
-    state[:, K_ESTIMATOR:K_CBM] = initial_estimator_state(n)
-    state[:, K_CBM:K_PHASE] = initial_cbm_state(n)
-    state[:, K_PHASE] = PHASE_PASSIVE
-    state[:, K_COMMAND] = COMMAND_APPLY
+    """(n,) controller states of CONTROLLER_STATE_DTYPE: nothing measured, PASSIVE, APPLY."""
+    state = np.zeros(n, dtype=CONTROLLER_STATE_DTYPE)
+    state['thesis_estimator'] = initial_estimator_state(n)
+    state['thesis_cbm'] = initial_cbm_state(n)
+    state['supervisor'] = initial_supervisor_state(n)
+    state['phase'] = PHASE_PASSIVE
+    state['command'] = COMMAND_APPLY
     return state
+
+
+@njit
+def _self_consistent(sample):
+    """A tone-wheel sample's speed is the pitch over its own tooth period (or time since edge)."""
+    teeth = sample.teeth_per_revolution
+    if teeth <= 0.0 or sample.last_tooth_period_s <= 0.0:
+        return True
+    period_s = max(sample.last_tooth_period_s, sample.time_since_last_edge_s)
+    expected = 2.0 * math.pi / teeth / period_s
+    return abs(sample.speed_radps - expected) <= SELF_CONSISTENCY_FRACTION * expected + 0.01
+
+
+@njit
+def _fault_reset(row):
+    reset_estimate(row.front)
+    reset_supervisor(row.supervisor)
+    reset_cbm_row(row.thesis_cbm)
+
+
+@njit
+def _bike_step(row, time_s, front, rear, params):
+    """The bike pipeline (module docstring); returns (command, phase, cause)."""
+    front_radius = params.front_radius_m
+    rear_radius = params.rear_radius_m
+    rear_ok = False
+    if rear.present:
+        rear_result = gate_sample(
+            row.rear_gate,
+            time_s,
+            rear.speed_radps,
+            rear.valid,
+            _self_consistent(rear),
+            rear_radius,
+            params.gate,
+        )
+        if row.rear_gate.fault:
+            reset_estimate(row.rear)
+        elif rear_result == SAMPLE_ACCEPTED:
+            update_estimate(row.rear, time_s, rear, rear_radius, params.edge)
+        rear_ok = row.rear.valid and not row.rear_gate.fault
+    else:
+        reset_gate(row.rear_gate)
+        reset_estimate(row.rear)
+    front_result = gate_sample(
+        row.front_gate,
+        time_s,
+        front.speed_radps,
+        front.valid,
+        _self_consistent(front),
+        front_radius,
+        params.gate,
+    )
+    if row.front_gate.fault:
+        _fault_reset(row)
+        return COMMAND_APPLY, PHASE_FAULT, CAUSE_NONE
+    if front_result != SAMPLE_ACCEPTED:
+        return row.command, row.phase, row.cause  # a glitch changes nothing
+    update_estimate(row.front, time_s, front, front_radius, params.edge)
+    if not row.front.valid:
+        return COMMAND_APPLY, PHASE_PASSIVE, CAUSE_NONE
+    front_speed = row.front.omega_now_radps * front_radius
+    front_accel = row.front.omega_dot_radps2 * front_radius
+    rear_speed = row.rear.omega_now_radps * rear_radius
+    rear_ok = rear_ok and rear_speed >= REAR_PLAUSIBLE_FRACTION * front_speed - 1.0
+    row.rear_ok = rear_ok
+    reference_mps = update_reference(
+        row.reference,
+        time_s,
+        front_speed,
+        front_accel,
+        rear_ok,
+        rear_speed,
+        row.rear.omega_dot_radps2 * rear_radius,
+        params.reference,
+    )
+    working = row.working_cbm
+    working[:] = params.cbm
+    working[BP_MIN_ACTIVE_SPEED_MPS] = 0.0  # the passive check below uses the reference speed
+    if params.schedule.auto:
+        mu = row.friction.mu_hat if row.friction.started else params.friction.initial_mu
+        k1, k3, delay = scheduled_gains(params.schedule, mu)
+        working[BP_K1_MPS2] = k1
+        working[BP_K3_MPS2] = k3
+        working[BP_RELEASE_DELAY_S] = delay
+    releases_before = row.thesis_cbm[B_RELEASE_COUNT]
+    command = cbm_update_row(
+        row.thesis_cbm,
+        time_s,
+        row.front.omega_now_radps,
+        row.front.omega_dot_radps2,
+        row.front.omega_ddot_radps3,
+        working,
+    )
+    runaway = row.thesis_cbm[B_RELEASE_COUNT] > releases_before
+    cause = CAUSE_P_BOUNDARY if command == COMMAND_RELEASE else CAUSE_NONE
+    net_was_active = row.supervisor.net_active
+    final, supervisor_cause = supervise(
+        row.supervisor,
+        time_s,
+        command,
+        rear_ok,
+        row.reference.slip,
+        row.reference.decel_mps2,
+        row.rear.omega_dot_radps2 * rear_radius,
+        params.supervisor,
+    )
+    if supervisor_cause != CAUSE_NONE:
+        cause = supervisor_cause
+    runaway = runaway or (row.supervisor.net_active and not net_was_active)
+    update_friction(row.friction, time_s, row.reference.decel_mps2, runaway, params.friction)
+    if reference_mps < params.cbm[BP_MIN_ACTIVE_SPEED_MPS]:
+        reset_supervisor(row.supervisor)
+        return COMMAND_APPLY, PHASE_PASSIVE, CAUSE_NONE
+    if final == COMMAND_RELEASE:
+        phase = PHASE_RELEASE
+    elif final == COMMAND_HOLD:
+        phase = PHASE_HOLD
+    else:
+        phase = PHASE_APPLY
+        cause = CAUSE_NONE
+    return final, phase, cause
 
 
 @njit
@@ -299,18 +724,17 @@ def controller_step(i, ctrl_state, time_s, front, rear, true_slip, params):
     ----------
     i : int
         Episode (row of ``ctrl_state``).
-    ctrl_state : (N, CONTROLLER_STATE_COUNT) float64
+    ctrl_state : (N,) CONTROLLER_STATE_DTYPE
         From :func:`initial_controller_state`, updated in place.
     time_s : float
         Time stamp of the wheel-speed samples (strictly increasing per episode).
     front : record of WHEEL_SAMPLE_DTYPE
-        Front wheel sample (:mod:`~ebike_abs_controller.wheel_sample`); invalid samples do not
-        enter the estimate.
+        Front wheel sample (:mod:`~ebike_abs_controller.wheel_sample`).
     rear : record of WHEEL_SAMPLE_DTYPE
         Rear wheel sample of the same instant (``present`` False: no rear sensor).
     true_slip : float
-        Slip the baselines act on (the plant's relaxed slip, eq. 2.10; ignored by none and cbm).
-    params : (CONTROLLER_PARAM_COUNT,) float64
+        Slip the baselines act on (the plant's relaxed slip, eq. 2.10; ignored by the others).
+    params : record of CONTROLLER_PARAMS_DTYPE
         From :meth:`ControllerParams.as_array`.
 
     Returns
@@ -318,47 +742,47 @@ def controller_step(i, ctrl_state, time_s, front, rear, true_slip, params):
     int
         COMMAND_APPLY, COMMAND_HOLD or COMMAND_RELEASE.
     """
-    estimator_state = ctrl_state[:, K_ESTIMATOR:K_CBM]
-    estimator_update(
-        i,
-        estimator_state,
-        time_s,
-        front.speed_radps,
-        front.valid,
-        params[CP_ESTIMATOR:CP_CBM],
-    )
-    kind = int(params[CP_KIND])
-    if kind == KIND_CBM:
-        cbm_state = ctrl_state[:, K_CBM:K_PHASE]
-        command = cbm_update(
-            i,
-            cbm_state,
-            time_s,
-            estimator_state[i, E_OMEGA_HAT],
-            estimator_state[i, E_OMEGA_DOT],
-            estimator_state[i, E_OMEGA_DDOT],
-            params[CP_CBM:CP_BASELINE],
-        )
-        phase = cbm_state[i, B_PHASE]
+    row = ctrl_state[i]
+    kind = params.kind
+    cause = CAUSE_NONE
+    if kind == KIND_BIKE:
+        command, phase, cause = _bike_step(row, time_s, front, rear, params)
     else:
-        if kind == KIND_BANGBANG:
-            command = bangbang_command(true_slip, params[CP_BASELINE:])
-        elif kind == KIND_ORACLE:
-            command = oracle_command(true_slip, params[CP_BASELINE:])
+        estimate = row.thesis_estimator
+        estimator_update_row(estimate, time_s, front.speed_radps, front.valid, params.estimator)
+        if kind == KIND_CBM:
+            command = cbm_update_row(
+                row.thesis_cbm,
+                time_s,
+                estimate[E_OMEGA_HAT],
+                estimate[E_OMEGA_DOT],
+                estimate[E_OMEGA_DDOT],
+                params.cbm,
+            )
+            phase = int(row.thesis_cbm[B_PHASE])
+            if command == COMMAND_RELEASE:
+                cause = CAUSE_P_BOUNDARY
         else:
-            command = COMMAND_APPLY
-        if kind == KIND_NONE:
-            phase = PHASE_PASSIVE
-        elif command == COMMAND_RELEASE:
-            phase = PHASE_RELEASE
-        elif command == COMMAND_HOLD:
-            phase = PHASE_HOLD
-        else:
-            phase = PHASE_APPLY
-    if command == COMMAND_RELEASE and ctrl_state[i, K_COMMAND] != COMMAND_RELEASE:
-        ctrl_state[i, K_RELEASE_COUNT] += 1.0
-    ctrl_state[i, K_PHASE] = phase
-    ctrl_state[i, K_COMMAND] = command
+            if kind == KIND_BANGBANG:
+                command = bangbang_command(true_slip, params.baseline)
+            elif kind == KIND_ORACLE:
+                command = oracle_command(true_slip, params.baseline)
+            else:
+                command = COMMAND_APPLY
+            if kind == KIND_NONE:
+                phase = PHASE_PASSIVE
+            elif command == COMMAND_RELEASE:
+                phase = PHASE_RELEASE
+            elif command == COMMAND_HOLD:
+                phase = PHASE_HOLD
+            else:
+                phase = PHASE_APPLY
+    if command == COMMAND_RELEASE and row.command != COMMAND_RELEASE:
+        row.release_count += 1
+        row.release_cause = cause
+    row.phase = phase
+    row.command = command
+    row.cause = cause
     return command
 
 
@@ -383,14 +807,14 @@ class Controller:
         return self._params
 
     def set_params(self, params: ControllerParams) -> None:
-        """Use ``params`` from the next sample on; a change of kind also resets the state."""
-        if params.kind != self._params.kind:
+        """Use ``params`` from the next sample on; a change of kind or mode resets the state."""
+        if params.kind_index != self._params.kind_index:
             self.reset()
         self._params = params
         self._vector = params.as_array()
 
     def reset(self) -> None:
-        """Forget all samples and return to PASSIVE (the release count restarts at 0)."""
+        """Forget all samples and return to PASSIVE (the counts restart at 0)."""
         self._state = initial_controller_state(1)
 
     def step(
@@ -414,34 +838,55 @@ class Controller:
         )
 
     @property
+    def state(self) -> np.ndarray:
+        """The (1,) state record (read-only use)."""
+        return self._state
+
+    @property
+    def bike_mode(self) -> bool:
+        """The bike pipeline runs (kind cbm, mode bike)."""
+        return self._params.kind_index == KIND_BIKE
+
+    @property
     def phase(self) -> int:
         """Phase (``ebike_abs_msgs/AbsStatus`` PHASE_* constant)."""
-        return int(self._state[0, K_PHASE])
+        return int(self._state[0]['phase'])
 
     @property
     def command(self) -> int:
         """Last valve command."""
-        return int(self._state[0, K_COMMAND])
+        return int(self._state[0]['command'])
 
     @property
     def release_count(self) -> int:
         """RELEASE phases entered since the last reset."""
-        return int(self._state[0, K_RELEASE_COUNT])
+        return int(self._state[0]['release_count'])
+
+    @property
+    def last_release_cause(self) -> int:
+        """AbsStatus RELEASE_CAUSE_* of the last switch to RELEASE (NONE before the first)."""
+        return int(self._state[0]['release_cause'])
 
     @property
     def omega_hat_radps(self) -> float:
-        """Estimated wheel speed."""
-        return float(self._state[0, K_ESTIMATOR + E_OMEGA_HAT])
+        """Estimated front wheel speed."""
+        if self.bike_mode:
+            return float(self._state[0]['front']['omega_now_radps'])
+        return float(self._state[0]['thesis_estimator'][E_OMEGA_HAT])
 
     @property
     def omega_dot_radps2(self) -> float:
-        """Estimated wheel angular acceleration."""
-        return float(self._state[0, K_ESTIMATOR + E_OMEGA_DOT])
+        """Estimated front wheel angular acceleration."""
+        if self.bike_mode:
+            return float(self._state[0]['front']['omega_dot_radps2'])
+        return float(self._state[0]['thesis_estimator'][E_OMEGA_DOT])
 
     @property
     def omega_ddot_radps3(self) -> float:
-        """Estimated wheel angular jerk."""
-        return float(self._state[0, K_ESTIMATOR + E_OMEGA_DDOT])
+        """Estimated front wheel angular jerk."""
+        if self.bike_mode:
+            return float(self._state[0]['front']['omega_ddot_radps3'])
+        return float(self._state[0]['thesis_estimator'][E_OMEGA_DDOT])
 
     @property
     def wheel_deceleration_mps2(self) -> float:
@@ -450,16 +895,63 @@ class Controller:
 
     @property
     def reference_speed_mps(self) -> float:
-        """CBM reference speed ``v_ref``, the bike-speed estimate of the passive check.
+        """Bike-speed estimate: the bike pipeline's reference, or the thesis CBM's ``v_ref``.
 
-        See :mod:`ebike_abs_controller.cbm`; NaN for the other kinds, which have no passive check.
+        NaN for the other kinds, which have no reference.
         """
-        if self._params.kind != KINDS[KIND_CBM]:
+        if self.bike_mode:
+            return float(self._state[0]['reference']['speed_mps'])
+        if self._params.kind != 'cbm':
             return math.nan
-        return float(self._state[0, K_CBM + B_REFERENCE_SPEED_MPS])
+        return float(self._state[0]['thesis_cbm'][B_REFERENCE_SPEED_MPS])
+
+    @property
+    def rear_reference(self) -> bool:
+        """The reference speed came from the rear wheel at the last sample."""
+        return self.bike_mode and bool(self._state[0]['rear_ok'])
+
+    @property
+    def slip_estimate(self) -> float:
+        """Front-wheel slip estimate (bike mode; NaN otherwise)."""
+        return float(self._state[0]['reference']['slip']) if self.bike_mode else math.nan
+
+    @property
+    def bike_deceleration_mps2(self) -> float:
+        """Filtered bike deceleration estimate (bike mode; NaN otherwise)."""
+        return float(self._state[0]['reference']['decel_mps2']) if self.bike_mode else math.nan
+
+    @property
+    def friction_estimate(self) -> float:
+        """Peak friction estimate (bike mode; NaN otherwise or before the first sample)."""
+        friction = self._state[0]['friction']
+        return float(friction['mu_hat']) if self.bike_mode and friction['started'] else math.nan
+
+    @property
+    def surface(self) -> str:
+        """Gain-table entry in use: the schedule's nearest, else '' (a fixed surface)."""
+        return self._params.surface_name(self.friction_estimate)
+
+    @property
+    def lift_off_protection_active(self) -> bool:
+        """The lift-off protection limits the front pressure now."""
+        return self.bike_mode and bool(self._state[0]['supervisor']['lift_active'])
+
+    @property
+    def implausible_sample_count(self) -> int:
+        """Samples (both wheels) rejected by the plausibility gate since the last reset."""
+        row = self._state[0]
+        return int(row['front_gate']['rejected_count'] + row['rear_gate']['rejected_count'])
+
+    @property
+    def implausible_fault(self) -> bool:
+        """The front stream stays implausible: the controller commands APPLY."""
+        return self.bike_mode and bool(self._state[0]['front_gate']['fault'])
 
     @property
     def estimate_lag_s(self) -> float:
         """How far the estimates lag the newest sample (the estimator's group delay)."""
         row = self._state[0]
-        return float(row[K_ESTIMATOR + E_LATEST_TIME_S] - row[K_ESTIMATOR + E_ESTIMATE_TIME_S])
+        if self.bike_mode:
+            return float(row['front']['latest_time_s'] - row['front']['estimate_time_s'])
+        estimate = row['thesis_estimator']
+        return float(estimate[E_LATEST_TIME_S] - estimate[E_ESTIMATE_TIME_S])

@@ -1,0 +1,192 @@
+"""Slip safety net and rear-wheel lift-off protection: the last word on the valve command.
+
+The CBM (:mod:`~ebike_abs_controller.cbm`) acts on the front wheel's acceleration alone. Two
+situations it cannot see are watched here, each needing the rear wheel's reference (they are off
+while the reference comes from the front-only bound):
+
+**Slip safety net.** On snow and ice the wheel can slide into lock at a deceleration below ``k1``,
+so no P boundary ever fires, and once locked its acceleration is 0 (round 1's README). With the
+rear reference the slip is measured: a slip estimate below ``net_slip`` for ``net_time_s``
+commands RELEASE (cause ``SLIP_SAFETY_NET``) until the slip has recovered above
+``net_recover_slip`` and at least ``net_min_release_s`` has passed.
+
+**Lift-off protection** (Bosch eBike ABS's rear-wheel lift-off detection). With the front brake
+alone the rear wheel unloads completely at the deceleration
+
+    a_pitch = g (1 - lambda) L / h_G        (table 2.3: 9.8 x 0.625 x 1.2 / 1.0 = 7.35 m/s^2)
+
+and above it the bike pitches over the front wheel. From what the bike measures:
+
+* the bike deceleration estimate (from the rear wheel) against the limit: at ``hold_fraction``
+  of it the pressure is held (APPLY becomes HOLD), at ``release_fraction`` it is released;
+* the rear wheel departing from the bike: a lifted, unbraked rear wheel loses its road contact
+  and only its bearing friction slows it, so its deceleration drops away from the bike's. A rear
+  wheel deceleration more than ``rear_drop_mps2`` below the filtered bike deceleration while that
+  is above ``hold_fraction`` of the limit releases for ``lift_release_s``.
+
+Either action counts as the lift-off protection being active (``AbsStatus``); a release it
+commands has the cause ``LIFT_OFF``. ``enabled`` false (``lift_off_protection: false``) is the
+expert mode: no limit on the front pressure.
+
+State: one record of :data:`SUPERVISOR_STATE_DTYPE` per episode; parameters: a record of
+:data:`SUPERVISOR_PARAMS_DTYPE` (:meth:`SupervisorParams.record`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ebike_abs_controller.commands import COMMAND_APPLY, COMMAND_HOLD, COMMAND_RELEASE
+from ebike_abs_controller.config import bounded
+from ebike_abs_controller.gain_table import check_fields
+from ebike_abs_controller.jit import njit
+
+# release causes: the AbsStatus RELEASE_CAUSE_* values
+CAUSE_NONE = 0
+CAUSE_P_BOUNDARY = 1
+CAUSE_SLIP_SAFETY_NET = 2
+CAUSE_LIFT_OFF = 3
+
+SUPERVISOR_STATE_DTYPE = np.dtype(
+    [
+        ('slip_below_since_s', np.float64),  # first sample of the current run below net_slip
+        ('net_active', np.bool_),
+        ('net_since_s', np.float64),
+        ('lift_release_until_s', np.float64),
+        ('lift_active', np.bool_),  # the lift-off protection limits the pressure now
+    ]
+)
+
+SUPERVISOR_PARAMS_DTYPE = np.dtype(
+    [
+        ('net_enabled', np.bool_),
+        ('net_slip', np.float64),
+        ('net_time_s', np.float64),
+        ('net_recover_slip', np.float64),
+        ('net_min_release_s', np.float64),
+        ('lift_enabled', np.bool_),
+        ('pitch_limit_mps2', np.float64),
+        ('hold_fraction', np.float64),
+        ('release_fraction', np.float64),
+        ('rear_drop_mps2', np.float64),
+        ('lift_release_s', np.float64),
+    ]
+)
+
+
+@dataclass(frozen=True)
+class SupervisorParams:
+    """Settings of the slip safety net and the lift-off protection (module docstring)."""
+
+    net_enabled: bool
+    net_slip: float = bounded(-1.0, 0.0)
+    net_time_s: float = bounded(0.0, 1.0)
+    net_recover_slip: float = bounded(-1.0, 0.0)
+    net_min_release_s: float = bounded(0.0, 1.0)
+    lift_enabled: bool
+    pitch_limit_mps2: float = bounded(0.0, 100.0, strict_min=True)
+    hold_fraction: float = bounded(0.0, 2.0)
+    release_fraction: float = bounded(0.0, 2.0)
+    rear_drop_mps2: float = bounded(0.0, 100.0)
+    lift_release_s: float = bounded(0.0, 1.0)
+
+    def __post_init__(self) -> None:
+        check_fields(self, 'brake supervisor')
+
+    def record(self) -> np.ndarray:
+        """0-d record of :data:`SUPERVISOR_PARAMS_DTYPE`."""
+        values = np.zeros((), dtype=SUPERVISOR_PARAMS_DTYPE)
+        for name in SUPERVISOR_PARAMS_DTYPE.names:
+            values[name] = getattr(self, name)
+        return values
+
+
+def pitch_limit_mps2(gravity_mps2: float, front_weight_fraction: float, cog_height_m: float,
+                     wheelbase_m: float) -> float:
+    """``g (1 - lambda) L / h_G``: the deceleration that unloads the rear wheel (front brake)."""
+    if cog_height_m <= 0.0:
+        return 100.0  # no load transfer: no pitch limit within any tyre's reach
+    return gravity_mps2 * (1.0 - front_weight_fraction) * wheelbase_m / cog_height_m
+
+
+def initial_supervisor_state(count: int) -> np.ndarray:
+    """(count,) supervisor states: nothing active."""
+    state = np.zeros(count, dtype=SUPERVISOR_STATE_DTYPE)
+    state['slip_below_since_s'] = np.inf
+    state['lift_release_until_s'] = -np.inf
+    return state
+
+
+@njit
+def reset_supervisor(sup):
+    """Nothing active (after a fault or below the active speed)."""
+    sup.slip_below_since_s = np.inf
+    sup.net_active = False
+    sup.lift_release_until_s = -np.inf
+    sup.lift_active = False
+
+
+@njit
+def supervise(sup, time_s, command, rear_ok, slip, decel_mps2, rear_accel_mps2, params):
+    """Final valve command and the cause of a RELEASE it commands itself.
+
+    Parameters
+    ----------
+    sup : record of SUPERVISOR_STATE_DTYPE
+        Updated in place.
+    time_s : float
+        Sample stamp.
+    command : int
+        The CBM's command.
+    rear_ok : bool
+        The reference comes from the rear wheel (else both functions are idle).
+    slip : float
+        Front-wheel slip estimate.
+    decel_mps2 : float
+        Filtered bike deceleration (positive when braking).
+    rear_accel_mps2 : float
+        Rear-wheel rim acceleration estimate (negative when slowing).
+    params : record of SUPERVISOR_PARAMS_DTYPE
+
+    Returns
+    -------
+    (int, int)
+        The command and CAUSE_SLIP_SAFETY_NET / CAUSE_LIFT_OFF when this stage commands the
+        release, else CAUSE_NONE (a CBM release keeps its P-boundary cause).
+    """
+    if not rear_ok:
+        reset_supervisor(sup)
+        return command, CAUSE_NONE
+    if params.net_enabled:
+        if slip < params.net_slip:
+            if not np.isfinite(sup.slip_below_since_s):
+                sup.slip_below_since_s = time_s
+            if not sup.net_active and time_s - sup.slip_below_since_s + 1e-9 >= params.net_time_s:
+                sup.net_active = True
+                sup.net_since_s = time_s
+        else:
+            sup.slip_below_since_s = np.inf
+        if (
+            sup.net_active
+            and slip > params.net_recover_slip
+            and time_s - sup.net_since_s + 1e-9 >= params.net_min_release_s
+        ):
+            sup.net_active = False
+    sup.lift_active = False
+    if params.lift_enabled:
+        limit = params.pitch_limit_mps2
+        near_limit = decel_mps2 >= params.hold_fraction * limit
+        if near_limit and -rear_accel_mps2 < decel_mps2 - params.rear_drop_mps2:
+            sup.lift_release_until_s = time_s + params.lift_release_s
+        if decel_mps2 >= params.release_fraction * limit or time_s < sup.lift_release_until_s:
+            sup.lift_active = True
+            if not sup.net_active:
+                return COMMAND_RELEASE, CAUSE_LIFT_OFF
+        elif near_limit and command == COMMAND_APPLY:
+            sup.lift_active = True
+            command = COMMAND_HOLD
+    if sup.net_active:
+        return COMMAND_RELEASE, CAUSE_SLIP_SAFETY_NET
+    return command, CAUSE_NONE

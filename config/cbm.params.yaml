@@ -49,6 +49,7 @@
     edge_consistency_fraction: 0.03   # an edge off the line by more than this fraction ...
     edge_consistency_accel_mps2: 100.0  # ... plus this rim acceleration x period is held back
     edge_overdue_factor: 2.5          # periods without an edge before pitch/tau enters the fit
+    rear_edge_window_s: 0.05          # the rear (reference) wheel: a longer window, less noise
     # reference speed: the rear wheel; without it the bound of reference_decel_mps2 above
     decel_filter_s: 0.01              # low-pass of the bike deceleration
     grip_fraction: 0.95               # front-only: the front wheel grips above this x v_ref
@@ -60,12 +61,17 @@
     friction_peak_hold_s: 0.05
     friction_probe_delay_s: 0.1       # no run-away for this long: the estimate probes upward ...
     friction_probe_rate_per_s: 0.5    # ... at this rate
-    # slip safety net (rear reference only): slip below slip for time_s -> RELEASE until above
-    # recover_slip and at least min_release_s
+    # slip safety net (rear reference only): slip beyond factor x the tyre's peak slip (scheduled
+    # like the gains: wet -0.12, snow -0.31, ice -0.39) for time_s -> RELEASE until above
+    # recover_factor x the peak slip and at least min_release_s; beyond hold_factor x the peak slip
+    # APPLY becomes HOLD (the pressure stops rising near the tyre's peak)
     slip_safety_net: true
-    slip_safety_net_slip: -0.35
-    slip_safety_net_time_s: 0.015
-    slip_safety_net_recover_slip: -0.15
+    slip_safety_net_factor: 1.5
+    slip_safety_net_time_s: 0.01
+    slip_safety_net_recover_factor: 0.8
+    slip_safety_net_hold_factor: 0.7
+    # a CBM release while the slip is within this x the peak slip becomes HOLD (0: never)
+    slip_release_gate_factor: 0.5
     slip_safety_net_min_release_s: 0.01
     # lift-off protection (issue 11; rear reference only): bike deceleration against the pitch
     # limit g (1 - lambda) L / h_G = 7.35 m/s^2: HOLD at hold_fraction of it, RELEASE at

@@ -29,11 +29,8 @@ from ebike_abs_controller.commands import (
 )
 from ebike_abs_controller.config import ConfigError
 from ebike_abs_controller.controller import (
-    CONTROLLER_PARAM_COUNT,
-    CP_CBM,
-    CP_KIND,
-    K_COMMAND,
-    K_RELEASE_COUNT,
+    CONTROLLER_PARAMS_DTYPE,
+    KIND_CBM,
     Controller,
     ControllerParams,
     ControllerSettings,
@@ -435,17 +432,17 @@ def test_jitted_batch_loop_matches_the_single_episode_class():
     omega = np.array([rim_trace(0.119, 6.9, -a, [(0.0, 0.0)])[1] for a in decels])
     params = controller(release_delay_s=0.01).params
     vector = params.as_array()
-    assert vector.shape == (CONTROLLER_PARAM_COUNT,) and vector[CP_KIND] == 1  # cbm
-    assert vector[CP_CBM] == 1  # P1
+    assert vector.dtype == CONTROLLER_PARAMS_DTYPE and vector['kind'] == KIND_CBM  # thesis cbm
+    assert vector['cbm'][0] == 1  # P1
     expected = np.array([run(Controller(params), times, w)[0] for w in omega])
     state = initial_controller_state(omega.shape[0])
     commands = np.zeros(omega.shape, dtype=np.int64)
     front = np.zeros(omega.shape, dtype=WHEEL_SAMPLE_DTYPE)
     front['speed_radps'], front['valid'], front['present'] = omega, True, True
-    batch_loop(times, front, empty_samples(omega.shape[0]), vector, state, commands)
+    batch_loop(times, front, empty_samples(omega.shape[0]), vector.reshape(1)[0], state, commands)
     np.testing.assert_array_equal(commands, expected)
-    np.testing.assert_array_equal(state[:, K_COMMAND], commands[:, -1])
-    assert state[:, K_RELEASE_COUNT].max() > 0 and state[:, K_RELEASE_COUNT].min() == 0
+    np.testing.assert_array_equal(state['command'], commands[:, -1])
+    assert state['release_count'].max() > 0 and state['release_count'].min() == 0
 
 
 def test_controller_class_getters_reset_and_set_params():
@@ -512,12 +509,21 @@ def test_settings_file_and_gain_overrides():
     table = load_gain_table()  # the installed config/cbm_gains.yaml
     settings = load_controller_settings()
     params = settings.controller_params('cbm')
-    assert params.cbm.k1_mps2 == table['dry'].k1_mps2  # cbm.params.yaml: surface dry
-    assert params.cbm.release_delay_s == table['dry'].release_delay_s
+    assert (settings.mode, settings.surface) == ('bike', 'auto')  # cbm.params.yaml
+    assert params.bike is not None and bool(params.bike.schedule['auto'])
+    # auto starts from the entry nearest to the initial friction estimate (0.82: wet)
+    assert params.cbm.k1_mps2 == table['wet'].k1_mps2
     assert params.cbm.wheel_radius_m == RADIUS_M  # config/bike.yaml
     assert params.cbm.r_boundaries == ('R2', 'R3')
     assert params.cbm.reference_decel_mps2 == REFERENCE_DECEL_MPS2
     assert params.baseline.reference_slip == -0.1  # thesis section 2.5
+    dry = load_controller_settings(surface='dry').controller_params('cbm')
+    assert dry.cbm.k1_mps2 == table['dry'].k1_mps2 and not bool(dry.bike.schedule['auto'])
+    thesis = load_controller_settings(mode='thesis', surface='wet').controller_params('cbm')
+    round1 = load_gain_table(gain_table_path('cbm_gains_round1.yaml'))
+    assert thesis.bike is None and thesis.cbm.k1_mps2 == round1['wet'].k1_mps2
+    with pytest.raises(ConfigError, match='mode thesis needs a surface'):
+        load_controller_settings(mode='thesis').controller_params('cbm')
     snow = load_controller_settings(surface='snow', k3_mps2=20.0).controller_params('cbm')
     assert (snow.cbm.k1_mps2, snow.cbm.k3_mps2, snow.cbm.release_delay_s) == (
         table['snow'].k1_mps2,

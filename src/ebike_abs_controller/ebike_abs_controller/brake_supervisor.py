@@ -6,14 +6,21 @@ while the reference comes from the front-only bound):
 
 **Slip safety net.** On snow and ice the wheel can slide into lock at a deceleration below ``k1``,
 so no P boundary ever fires, and once locked its acceleration is 0 (round 1's README). With the
-rear reference the slip is measured: a slip estimate below ``net_slip`` for ``net_time_s``
-commands RELEASE (cause ``SLIP_SAFETY_NET``) until the slip has recovered above
-``net_recover_slip`` and at least ``net_min_release_s`` has passed.
+rear reference the slip is measured: a slip estimate beyond ``net_slip_factor`` times the slip
+of the tyre's force peak (scheduled on the friction estimate like the gains: wet -0.12, snow
+-0.31, ice -0.39) for ``net_time_s`` commands RELEASE (cause ``SLIP_SAFETY_NET``) until the slip
+has recovered above ``net_recover_factor`` times the peak slip and at least ``net_min_release_s``
+has passed. Before that, a slip beyond ``net_hold_factor`` times the peak slip turns APPLY into
+HOLD: the pressure stops rising where the tyre is at its peak, which matters where the wheel's
+deceleration grows too slowly for a P boundary (snow and ice: a flat, wide force peak). And a CBM release while the slip is still within
+``release_gate_factor`` times the peak slip (the tyre on the stable side of its peak: a road bump
+or sensor noise moved the wheel, not a run-away) becomes HOLD (mixed slip-deceleration logic).
 
 **Lift-off protection** (Bosch eBike ABS's rear-wheel lift-off detection). With the front brake
 alone the rear wheel unloads completely at the deceleration
 
-    a_pitch = g (1 - lambda) L / h_G        (table 2.3: 9.8 x 0.625 x 1.2 / 1.0 = 7.35 m/s^2)
+    a_pitch = g (1 - lambda) L / h_G        (table 2.3: 9.8 x 0.625 x 1.2 / 1.0 = 7.35 m/s^2,
+                                             bike_parameters.pitch_limit_deceleration)
 
 and above it the bike pitches over the front wheel. From what the bike measures:
 
@@ -62,9 +69,11 @@ SUPERVISOR_STATE_DTYPE = np.dtype(
 SUPERVISOR_PARAMS_DTYPE = np.dtype(
     [
         ('net_enabled', np.bool_),
-        ('net_slip', np.float64),
+        ('net_slip_factor', np.float64),
         ('net_time_s', np.float64),
-        ('net_recover_slip', np.float64),
+        ('net_recover_factor', np.float64),
+        ('net_hold_factor', np.float64),
+        ('release_gate_factor', np.float64),
         ('net_min_release_s', np.float64),
         ('lift_enabled', np.bool_),
         ('pitch_limit_mps2', np.float64),
@@ -81,9 +90,11 @@ class SupervisorParams:
     """Settings of the slip safety net and the lift-off protection (module docstring)."""
 
     net_enabled: bool
-    net_slip: float = bounded(-1.0, 0.0)
+    net_slip_factor: float = bounded(0.0, 10.0)
     net_time_s: float = bounded(0.0, 1.0)
-    net_recover_slip: float = bounded(-1.0, 0.0)
+    net_recover_factor: float = bounded(0.0, 10.0)
+    net_hold_factor: float = bounded(0.0, 10.0)
+    release_gate_factor: float = bounded(0.0, 10.0)
     net_min_release_s: float = bounded(0.0, 1.0)
     lift_enabled: bool
     pitch_limit_mps2: float = bounded(0.0, 100.0, strict_min=True)
@@ -101,14 +112,6 @@ class SupervisorParams:
         for name in SUPERVISOR_PARAMS_DTYPE.names:
             values[name] = getattr(self, name)
         return values
-
-
-def pitch_limit_mps2(gravity_mps2: float, front_weight_fraction: float, cog_height_m: float,
-                     wheelbase_m: float) -> float:
-    """``g (1 - lambda) L / h_G``: the deceleration that unloads the rear wheel (front brake)."""
-    if cog_height_m <= 0.0:
-        return 100.0  # no load transfer: no pitch limit within any tyre's reach
-    return gravity_mps2 * (1.0 - front_weight_fraction) * wheelbase_m / cog_height_m
 
 
 def initial_supervisor_state(count: int) -> np.ndarray:
@@ -129,7 +132,9 @@ def reset_supervisor(sup):
 
 
 @njit
-def supervise(sup, time_s, command, rear_ok, slip, decel_mps2, rear_accel_mps2, params):
+def supervise(
+    sup, time_s, command, rear_ok, slip, peak_slip, decel_mps2, rear_accel_mps2, params
+):
     """Final valve command and the cause of a RELEASE it commands itself.
 
     Parameters
@@ -144,6 +149,8 @@ def supervise(sup, time_s, command, rear_ok, slip, decel_mps2, rear_accel_mps2, 
         The reference comes from the rear wheel (else both functions are idle).
     slip : float
         Front-wheel slip estimate.
+    peak_slip : float
+        Slip of the tyre's force peak (negative) the thresholds are multiples of.
     decel_mps2 : float
         Filtered bike deceleration (positive when braking).
     rear_accel_mps2 : float
@@ -160,7 +167,7 @@ def supervise(sup, time_s, command, rear_ok, slip, decel_mps2, rear_accel_mps2, 
         reset_supervisor(sup)
         return command, CAUSE_NONE
     if params.net_enabled:
-        if slip < params.net_slip:
+        if slip < params.net_slip_factor * peak_slip:
             if not np.isfinite(sup.slip_below_since_s):
                 sup.slip_below_since_s = time_s
             if not sup.net_active and time_s - sup.slip_below_since_s + 1e-9 >= params.net_time_s:
@@ -170,10 +177,14 @@ def supervise(sup, time_s, command, rear_ok, slip, decel_mps2, rear_accel_mps2, 
             sup.slip_below_since_s = np.inf
         if (
             sup.net_active
-            and slip > params.net_recover_slip
+            and slip > params.net_recover_factor * peak_slip
             and time_s - sup.net_since_s + 1e-9 >= params.net_min_release_s
         ):
             sup.net_active = False
+        if command == COMMAND_APPLY and slip < params.net_hold_factor * peak_slip:
+            command = COMMAND_HOLD
+        elif command == COMMAND_RELEASE and slip > params.release_gate_factor * peak_slip:
+            command = COMMAND_HOLD
     sup.lift_active = False
     if params.lift_enabled:
         limit = params.pitch_limit_mps2

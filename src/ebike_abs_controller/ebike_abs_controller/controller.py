@@ -47,6 +47,7 @@ parameters with its values, so :class:`ControllerSettings` holds ranges and type
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -82,7 +83,6 @@ from ebike_abs_controller.brake_supervisor import (
     SUPERVISOR_STATE_DTYPE,
     SupervisorParams,
     initial_supervisor_state,
-    pitch_limit_mps2,
     reset_supervisor,
     supervise,
 )
@@ -132,6 +132,7 @@ from ebike_abs_controller.gain_schedule import (
     schedule_entries,
     schedule_record,
     scheduled_gains,
+    scheduled_peak_slip,
 )
 from ebike_abs_controller.gain_table import (
     PACKAGE,
@@ -200,6 +201,7 @@ CONTROLLER_PARAMS_DTYPE = np.dtype(
         ('rear_radius_m', np.float64),
         ('gate', GATE_PARAMS_DTYPE),
         ('edge', EDGE_PARAMS_DTYPE),
+        ('rear_edge', EDGE_PARAMS_DTYPE),
         ('reference', REFERENCE_PARAMS_DTYPE),
         ('friction', FRICTION_PARAMS_DTYPE),
         ('schedule', SCHEDULE_PARAMS_DTYPE),
@@ -235,6 +237,7 @@ class BikePipeline:
 
     gate: GateParams
     edge: EdgeEstimatorParams
+    rear_edge: EdgeEstimatorParams
     reference: ReferenceParams
     friction: FrictionParams
     supervisor: SupervisorParams
@@ -285,6 +288,7 @@ class ControllerParams:
             values['rear_radius_m'] = self.bike.rear_radius_m or self.cbm.wheel_radius_m
             values['gate'] = self.bike.gate.record()
             values['edge'] = self.bike.edge.record()
+            values['rear_edge'] = self.bike.rear_edge.record()
             values['reference'] = self.bike.reference.record()
             values['friction'] = self.bike.friction.record()
             values['schedule'] = self.bike.schedule
@@ -338,6 +342,7 @@ class ControllerSettings:
     edge_consistency_fraction: float = bounded(0.0, 1.0)
     edge_consistency_accel_mps2: float = bounded(0.0, 1e4)
     edge_overdue_factor: float = bounded(1.0, 100.0)
+    rear_edge_window_s: float = bounded(0.0, 0.5, strict_min=True)
     # reference speed
     decel_filter_s: float = bounded(0.0, 1.0)
     grip_fraction: float = bounded(0.0, 1.0)
@@ -351,9 +356,11 @@ class ControllerSettings:
     friction_probe_rate_per_s: float = bounded(0.0, 100.0)
     # slip safety net and lift-off protection
     slip_safety_net: bool
-    slip_safety_net_slip: float = bounded(-1.0, 0.0)
+    slip_safety_net_factor: float = bounded(0.0, 10.0)
     slip_safety_net_time_s: float = bounded(0.0, 1.0)
-    slip_safety_net_recover_slip: float = bounded(-1.0, 0.0)
+    slip_safety_net_recover_factor: float = bounded(0.0, 10.0)
+    slip_safety_net_hold_factor: float = bounded(0.0, 10.0)
+    slip_release_gate_factor: float = bounded(0.0, 10.0)
     slip_safety_net_min_release_s: float = bounded(0.0, 1.0)
     lift_off_protection: bool
     lift_off_hold_fraction: float = bounded(0.0, 2.0)
@@ -414,9 +421,17 @@ class ControllerSettings:
         if auto and (kind == 'oracle' or (kind == 'cbm' and mode == 'thesis')):
             what = 'the oracle' if kind == 'oracle' else 'mode thesis'
             raise ConfigError(f'{what} needs a surface (surface: dry, wet, snow or ice), not auto')
-        table = self._gain_table(mode)
         tyres = load_tyre_table(self.tyre_table_file or None)
         gains = {name: getattr(self, name) for name in GAIN_NAMES}
+        if None in gains.values():
+            table = self._gain_table(mode)
+        else:  # every gain given: the table is not read; a one-entry schedule of the surface
+            if auto:
+                name = min(tyres, key=lambda t: abs(tyres[t].D - self.friction_initial))
+            else:
+                name = self.surface
+                tyre_for_surface(name, tyres)
+            table = {name: SurfaceGains(**gains)}
         if None in gains.values():
             if auto:
                 entries = schedule_entries(table, tyres)
@@ -435,7 +450,7 @@ class ControllerSettings:
         radius_m = self.wheel_radius_m if self.wheel_radius_m is not None else vehicle.wheel_radius_m
         rear_radius_m = self.rear_wheel_radius_m
         if rear_radius_m is None:
-            rear_radius_m = getattr(vehicle, 'rear_wheel_radius_m', radius_m)
+            rear_radius_m = vehicle.rear_wheel_radius_m
         # the baselines' tyre (the oracle's peak slip): the surface's, with auto the initial one
         tyre_surface = self.surface
         if auto:
@@ -458,12 +473,14 @@ class ControllerSettings:
         estimator = EstimatorParams(window_samples=self.estimator_window_samples)
         bike = None
         if mode == 'bike':
-            bike = self._bike_pipeline(table, tyres, auto, vehicle, rear_radius_m)
+            bike = self._bike_pipeline(table, tyres, auto, bike_params, rear_radius_m)
         return ControllerParams(
             kind=kind, estimator=estimator, cbm=cbm, baseline=baseline, mode=mode, bike=bike
         )
 
-    def _bike_pipeline(self, table, tyres, auto, vehicle, rear_radius_m) -> BikePipeline:
+    def _bike_pipeline(self, table, tyres, auto, bike_params, rear_radius_m) -> BikePipeline:
+        vehicle = bike_params.vehicle
+        pitch_limit = bike_params.pitch_limit_mps2
         gate = GateParams(
             max_rim_accel_mps2=self.plausibility_max_rim_accel_mps2,
             max_speed_mps=self.plausibility_max_speed_mps,
@@ -479,6 +496,7 @@ class ControllerSettings:
             consistency_accel_mps2=self.edge_consistency_accel_mps2,
             overdue_factor=self.edge_overdue_factor,
         )
+        rear_edge = dataclasses.replace(edge, window_s=self.rear_edge_window_s)
         reference = ReferenceParams(
             fallback_decel_mps2=self.reference_decel_mps2,
             decel_filter_s=self.decel_filter_s,
@@ -499,17 +517,14 @@ class ControllerSettings:
         )
         supervisor = SupervisorParams(
             net_enabled=self.slip_safety_net,
-            net_slip=self.slip_safety_net_slip,
+            net_slip_factor=self.slip_safety_net_factor,
             net_time_s=self.slip_safety_net_time_s,
-            net_recover_slip=self.slip_safety_net_recover_slip,
+            net_recover_factor=self.slip_safety_net_recover_factor,
+            net_hold_factor=self.slip_safety_net_hold_factor,
+            release_gate_factor=self.slip_release_gate_factor,
             net_min_release_s=self.slip_safety_net_min_release_s,
             lift_enabled=self.lift_off_protection,
-            pitch_limit_mps2=pitch_limit_mps2(
-                vehicle.gravity_mps2,
-                vehicle.front_weight_fraction,
-                vehicle.cog_height_m,
-                vehicle.wheelbase_m,
-            ),
+            pitch_limit_mps2=min(pitch_limit, 100.0),
             hold_fraction=self.lift_off_hold_fraction,
             release_fraction=self.lift_off_release_fraction,
             rear_drop_mps2=self.lift_off_rear_drop_mps2,
@@ -519,10 +534,11 @@ class ControllerSettings:
         return BikePipeline(
             gate=gate,
             edge=edge,
+            rear_edge=rear_edge,
             reference=reference,
             friction=friction,
             supervisor=supervisor,
-            schedule=schedule_record(table, tyres, schedule_auto),
+            schedule=schedule_record(table, tyres, schedule_auto, '' if auto else self.surface),
             entries=tuple(schedule_entries(table, tyres)),
             rear_radius_m=float(rear_radius_m),
         )
@@ -631,7 +647,7 @@ def _bike_step(row, time_s, front, rear, params):
         if row.rear_gate.fault:
             reset_estimate(row.rear)
         elif rear_result == SAMPLE_ACCEPTED:
-            update_estimate(row.rear, time_s, rear, rear_radius, params.edge)
+            update_estimate(row.rear, time_s, rear, rear_radius, params.rear_edge)
         rear_ok = row.rear.valid and not row.rear_gate.fault
     else:
         reset_gate(row.rear_gate)
@@ -671,8 +687,9 @@ def _bike_step(row, time_s, front, rear, params):
     working = row.working_cbm
     working[:] = params.cbm
     working[BP_MIN_ACTIVE_SPEED_MPS] = 0.0  # the passive check below uses the reference speed
+    mu = row.friction.mu_hat if row.friction.started else params.friction.initial_mu
+    peak_slip = scheduled_peak_slip(params.schedule, mu)
     if params.schedule.auto:
-        mu = row.friction.mu_hat if row.friction.started else params.friction.initial_mu
         k1, k3, delay = scheduled_gains(params.schedule, mu)
         working[BP_K1_MPS2] = k1
         working[BP_K3_MPS2] = k3
@@ -695,6 +712,7 @@ def _bike_step(row, time_s, front, rear, params):
         command,
         rear_ok,
         row.reference.slip,
+        peak_slip,
         row.reference.decel_mps2,
         row.rear.omega_dot_radps2 * rear_radius,
         params.supervisor,
@@ -797,7 +815,7 @@ class Controller:
 
     def __init__(self, params: ControllerParams) -> None:
         self._params = params
-        self._vector = params.as_array()
+        self._vector = params.as_array().reshape(1)
         self._state = initial_controller_state(1)
         self._no_rear = empty_samples(1)
 
@@ -811,7 +829,7 @@ class Controller:
         if params.kind_index != self._params.kind_index:
             self.reset()
         self._params = params
-        self._vector = params.as_array()
+        self._vector = params.as_array().reshape(1)
 
     def reset(self) -> None:
         """Forget all samples and return to PASSIVE (the counts restart at 0)."""
@@ -833,7 +851,7 @@ class Controller:
             rear = self._no_rear
         return int(
             controller_step(
-                0, self._state, float(time_s), front[0], rear[0], float(true_slip), self._vector
+                0, self._state, float(time_s), front[0], rear[0], float(true_slip), self._vector[0]
             )
         )
 

@@ -29,7 +29,9 @@ prediction by more than ``consistency_fraction omega + (consistency_accel_mps2 /
 back for one edge. If the next one is back on the line, the held one was a glitch and is dropped;
 if the two held periods add up to one that is on the line, they were one period split by a doubled
 edge and enter as that one; if the next one departs too, the wheel really changed speed and both
-enter. A real change is thus seen at most one tooth period later, a single glitch never. A held
+enter. Glitches come alone: a second glitch decision right after one (no consistent edge between
+them) means the line is out of date (a wheel spinning up after a lock changes speed faster than
+the line follows), and the line restarts from the two newest measurements. A real change is thus seen at most one tooth period later, a single glitch never. A held
 edge is also released into the fit when no further edge comes for ``overdue_factor`` periods.
 
 Ideal sensor (``teeth_per_revolution`` = 0, the thesis's clean signal): every valid sample is a
@@ -84,6 +86,7 @@ EDGE_STATE_DTYPE = np.dtype(
         ('estimate_time_s', np.float64),  # instant omega_hat refers to (mean time of the points)
         ('latest_time_s', np.float64),  # newest sample seen
         ('glitch_count', np.int64),  # edge measurements dropped or merged as glitches
+        ('glitch_streak', np.int64),  # consecutive glitch decisions (2: the line is wrong)
     ]
 )
 
@@ -151,6 +154,7 @@ def reset_estimate(est):
     est.last_edge_s = 0.0
     est.last_period_s = 0.0
     est.pending = False
+    est.glitch_streak = 0
     est.valid = False
     est.omega_dot_radps2 = 0.0
     est.omega_ddot_radps3 = 0.0
@@ -249,6 +253,7 @@ def _take_edge(est, pitch_rad, edge_s, period_s, radius_m, params):
             est.pending_period_s = period_s
             est.pending_edge_s = edge_s
         else:
+            est.glitch_streak = max(est.glitch_streak - 1, 0)
             _push(est, mid_s, speed)
             est.last_period_s = period_s
         return
@@ -259,19 +264,32 @@ def _take_edge(est, pitch_rad, edge_s, period_s, radius_m, params):
     both_fast = speed > _line_at(est, mid_s) and est.pending_speed_radps > _line_at(
         est, est.pending_time_s
     )
-    if (
+    doubled = (
         departs
         and both_fast
         and not _departs(est, merged_mid_s, merged_speed, merged_period_s, radius_m, params)
-    ):
+    )
+    if (doubled or not departs) and est.glitch_streak > 0:
+        # glitches come alone: a second one in a row means the line itself is out of date (the
+        # wheel changed speed faster than it followed, e.g. spinning up after a lock), so the
+        # line restarts from the held and the new measurement
+        est.glitch_streak = 0
+        est.count = 0
+        _push(est, est.pending_time_s, est.pending_speed_radps)
+        _push(est, mid_s, speed)
+        est.last_period_s = period_s
+    elif doubled:
         est.glitch_count += 1  # a doubled edge split one period in two
+        est.glitch_streak += 1
         _push(est, merged_mid_s, merged_speed)
         est.last_period_s = merged_period_s
     elif not departs:
         est.glitch_count += 1  # the held measurement was a glitch (e.g. a missing tooth)
+        est.glitch_streak += 1
         _push(est, mid_s, speed)
         est.last_period_s = period_s
     else:  # both depart: the wheel really changed speed
+        est.glitch_streak = 0
         _push(est, est.pending_time_s, est.pending_speed_radps)
         _push(est, mid_s, speed)
         est.last_period_s = period_s

@@ -13,8 +13,9 @@ The estimate ``mu_hat``, re-estimated at every sample:
 * never stays below what the road is delivering now: ``mu_hat >= mu(a)`` (a low -> high jump
   raises it as soon as the bike decelerates harder than the estimate allows);
 * at every run-away (a release starting: P boundary or slip safety net) it becomes
-  ``runaway_margin`` times the largest ``mu(a)`` of the last ``peak_hold_s``: the peak just
-  passed. A high -> low jump is therefore caught at the first release on the new surface;
+  ``runaway_margin`` times the largest ``mu(a)`` of the last ``peak_hold_s`` (and of the next
+  ``peak_hold_s``, as the measured deceleration lags the tyre force): the peak just passed. A
+  high -> low jump is therefore caught at the first release on the new surface;
 * after ``probe_delay_s`` without a run-away it rises at ``probe_rate_per_s``: the schedule
   probes upward, so that after a low -> high jump it does not keep ice pressure on a wet road
   while the bike decelerates only as hard as the low estimate lets it;
@@ -134,6 +135,8 @@ def update_friction(fr, time_s, decel_mps2, runaway, params):
         fr.last_runaway_s = time_s
     elif time_s - fr.last_runaway_s >= params.probe_delay_s:
         mu += params.probe_rate_per_s * elapsed_s
+    if time_s - fr.last_runaway_s <= params.peak_hold_s:
+        mu = max(mu, params.runaway_margin * mu_now)  # the measured peak arrives with some lag
     mu = max(mu, mu_now)
     fr.mu_hat = min(max(mu, params.mu_min), params.mu_max)
     return fr.mu_hat

@@ -6,7 +6,8 @@ surface, and each surface has its peak friction, the Magic Formula's ``D`` in
 entries by that peak friction and interpolates ``k1``, ``k3`` and the R2 delay linearly in the
 friction estimate between the two neighbouring entries (clamped to the first and last entry
 outside them). With an explicit surface the schedule is off and the surface's entry is used as it
-is. :func:`nearest_entry` names the entry the schedule is nearest to (``AbsStatus.surface``).
+is. The slip of each tyre's force peak is scheduled the same way (:func:`scheduled_peak_slip`,
+for the slip safety net). :func:`nearest_entry` names the entry the schedule is nearest to (``AbsStatus.surface``).
 
 Parameters: a record of :data:`SCHEDULE_PARAMS_DTYPE` (:func:`schedule_record`).
 """
@@ -32,6 +33,8 @@ SCHEDULE_PARAMS_DTYPE = np.dtype(
         ('k1_mps2', np.float64, (MAX_ENTRIES,)),
         ('k3_mps2', np.float64, (MAX_ENTRIES,)),
         ('release_delay_s', np.float64, (MAX_ENTRIES,)),
+        ('peak_slip', np.float64, (MAX_ENTRIES,)),  # the tyre's slip at its force peak (< 0)
+        ('fixed_peak_slip', np.float64),  # a fixed surface's peak slip (auto False)
     ]
 )
 
@@ -61,18 +64,27 @@ def schedule_entries(
 
 
 def schedule_record(
-    table: Mapping[str, SurfaceGains], tyres: Mapping[str, TyreCoefficients], auto: bool
+    table: Mapping[str, SurfaceGains],
+    tyres: Mapping[str, TyreCoefficients],
+    auto: bool,
+    surface: str = '',
 ) -> np.ndarray:
-    """0-d record of :data:`SCHEDULE_PARAMS_DTYPE` of ``table`` (see :func:`schedule_entries`)."""
+    """0-d record of :data:`SCHEDULE_PARAMS_DTYPE` of ``table`` (see :func:`schedule_entries`).
+
+    ``surface``: the fixed surface (``auto`` False), whose tyre gives ``fixed_peak_slip``.
+    """
     record = np.zeros((), dtype=SCHEDULE_PARAMS_DTYPE)
     entries = schedule_entries(table, tyres)
     record['auto'] = auto
+    if surface in tyres:
+        record['fixed_peak_slip'] = tyres[surface].peak()[0]
     record['count'] = len(entries)
-    for k, (_, mu, gains) in enumerate(entries):
+    for k, (name, mu, gains) in enumerate(entries):
         record['peak_mu'][k] = mu
         record['k1_mps2'][k] = gains.k1_mps2
         record['k3_mps2'][k] = gains.k3_mps2
         record['release_delay_s'][k] = gains.release_delay_s
+        record['peak_slip'][k] = tyres[name].peak()[0]
     return record
 
 
@@ -96,6 +108,14 @@ def scheduled_gains(schedule, mu):
         _interpolate(schedule.k3_mps2, schedule.peak_mu, count, mu),
         _interpolate(schedule.release_delay_s, schedule.peak_mu, count, mu),
     )
+
+
+@njit
+def scheduled_peak_slip(schedule, mu):
+    """Slip of the tyre's force peak at friction ``mu`` (the fixed surface's without auto)."""
+    if not schedule.auto:
+        return schedule.fixed_peak_slip
+    return _interpolate(schedule.peak_slip, schedule.peak_mu, schedule.count, mu)
 
 
 def nearest_entry(entries: list[tuple[str, float, SurfaceGains]], mu: float) -> str:

@@ -97,7 +97,7 @@ def python_loop(runner: BatchRunner, scenario, controller) -> float:
         model.sensor.as_array(seed=scenario.seed)[None, :],
         model.sensor.as_array(seed=rear_sensor_seed(scenario.seed))[None, :],
         np.array([scenario.rear_sensor]),
-        controller.as_array()[None, :],
+        controller.as_array()[None],
         model.valves.as_array(),
         np.array(
             [
@@ -136,7 +136,8 @@ def solve_ivp_episode(runner: BatchRunner, scenario, controller) -> float:
     sensor_state, valve_state = initial_sensor_state(1), initial_valve_state(1)
     control_state = initial_controller_state(1)
     front, rear = empty_samples(1), empty_samples(1)
-    sensor_params, control_params = model.sensor.as_array(seed=scenario.seed), controller.as_array()
+    sensor_params = model.sensor.as_array(seed=scenario.seed)
+    control_params = controller.as_array().reshape(1)[0]
     valve_params = model.valves.as_array()
     derivative = np.empty(bd.STATE_COUNT)
     for k in range(int(scenario.max_duration_s / period)):

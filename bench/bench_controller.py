@@ -21,7 +21,6 @@ import numpy as np
 
 from ebike_abs_controller.acceleration_estimator import EstimatorParams
 from ebike_abs_controller.controller import (
-    K_RELEASE_COUNT,
     Controller,
     controller_step,
     initial_controller_state,
@@ -91,13 +90,21 @@ def bench_batch() -> None:
     front = np.zeros(omega.shape, dtype=WHEEL_SAMPLE_DTYPE)
     front['speed_radps'], front['valid'], front['present'] = omega, True, True
     rear = empty_samples(EPISODES)
-    base = load_controller_settings(surface='wet').controller_params('cbm')
+    base = load_controller_settings(mode='thesis', surface='wet').controller_params('cbm')
     print(
         f'controller_step inside one jitted loop over N = {EPISODES} episodes '
         f'({SAMPLES} samples, best of {REPEATS}):'
     )
-    for window in (5, 21):
-        params = dataclasses.replace(base, estimator=EstimatorParams(window)).as_array()
+    bike = load_controller_settings().controller_params('cbm')
+    variants = [
+        (
+            f'cbm (thesis), window {window:2d}',
+            dataclasses.replace(base, estimator=EstimatorParams(window)),
+        )
+        for window in (5, 21)
+    ] + [('bike pipeline, auto      ', bike)]
+    for label, variant in variants:
+        params = variant.as_array().reshape(1)[0]
         state = initial_controller_state(EPISODES)
         batch_loop(times[:2], front[:, :2], rear, slips[:2], params, state)  # compile
 
@@ -108,9 +115,9 @@ def bench_batch() -> None:
         total_s = best_of(REPEATS, run)
         per_sample_ns = total_s / (SAMPLES * EPISODES) * 1e9
         print(
-            f'  cbm, window {window:2d}: {per_sample_ns:6.0f} ns per episode-sample, '
+            f'  {label}: {per_sample_ns:6.0f} ns per episode-sample, '
             f'{total_s / SAMPLES * 1e6:6.1f} us per control period for all {EPISODES} '
-            f'(releases per episode: {state[:, K_RELEASE_COUNT].mean():.1f})'
+            f'(releases per episode: {state["release_count"].mean():.1f})'
         )
 
 

@@ -57,8 +57,8 @@
     friction_initial: 0.82            # before the first release (the wet entry)
     friction_min: 0.05
     friction_max: 1.0
-    friction_runaway_margin: 1.05     # at a run-away: this x the largest mu of the last peak_hold
-    friction_peak_hold_s: 0.05
+    friction_runaway_margin: 1.05     # at the peak (run-away, slip hold): this x mu(a)
+    friction_evaluation_delay_s: 0.035  # a run-away is evaluated this long after (filter lag)
     friction_probe_delay_s: 0.1       # no run-away for this long: the estimate probes upward ...
     friction_probe_rate_per_s: 0.5    # ... at this rate
     # slip safety net (rear reference only): slip beyond factor x the tyre's peak slip (scheduled

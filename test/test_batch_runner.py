@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from ebike_abs_controller.config import ConfigError
-from ebike_abs_controller.controller import load_controller_settings
-from ebike_abs_controller.gain_table import load_gain_table
+from ebike_abs_controller.controller import ROUND1_GAIN_TABLE, load_controller_settings
+from ebike_abs_controller.gain_table import gain_table_path, load_gain_table
 from ebike_abs_plant.wheel_speed_sensor import rear_sensor_seed
 from ebike_abs_tuner.batch_runner import TRACE_CHANNELS, BatchRunner, PlantModel
 
@@ -25,8 +25,9 @@ def tone_runner() -> BatchRunner:
 
 
 def cbm(surface: str, k1: float, delay: float):
+    # thesis mode: table 3.1 alone, as in round 1
     settings = load_controller_settings(
-        surface=surface, k1_mps2=k1, k3_mps2=k1, release_delay_s=delay
+        mode='thesis', surface=surface, k1_mps2=k1, k3_mps2=k1, release_delay_s=delay
     )
     return settings.controller_params('cbm')
 
@@ -56,7 +57,7 @@ def test_abs_off_wet_locks_and_thesis_gains_do_not_prevent_it(runner):
     settings = load_controller_settings(surface='wet')
     off = runner.run([wet], [settings.controller_params('none')]).episode(0)
     thesis = runner.run([wet], [cbm('wet', 16.38, 0.001)]).episode(0)
-    table = load_gain_table()['wet']  # the shipped, GA-tuned table
+    table = load_gain_table(gain_table_path(ROUND1_GAIN_TABLE))['wet']  # round 1's GA table
     tuned = runner.run([wet], [cbm('wet', table.k1_mps2, table.release_delay_s)]).episode(0)
     assert off['locked'] and off['min_slip'] < -0.9 and off['release_cycles'] == 0
     # a 1 ms release at 110 bar/s removes 0.11 bar: the thesis's wet gains cannot unlock the wheel

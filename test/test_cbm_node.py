@@ -391,7 +391,9 @@ def test_run_time_parameter_changes_are_validated(cbm_peer):
         assert not result.successful, name
         assert reason in result.reason, (name, result.reason)
     table = load_gain_table()
-    assert node.controller.params.cbm.k1_mps2 == table['dry'].k1_mps2  # dry entry, unchanged
+    # surface auto (the default): the schedule starts at the entry nearest the initial friction
+    # estimate (wet), unchanged by the refused values
+    assert node.controller.params.cbm.k1_mps2 == table['wet'].k1_mps2
     (result,) = node.set_parameters([Parameter('surface', value='ice')])
     assert result.successful, result.reason
     assert node.controller.params.cbm.k1_mps2 == table['ice'].k1_mps2
@@ -558,7 +560,7 @@ def test_an_edited_params_file_changes_the_declared_defaults(ros_context, config
         assert {name: values[name] for name in edits} == edits
         cbm = node.controller.params.cbm
         assert (cbm.k1_mps2, cbm.k2_per_s, cbm.reference_decel_mps2) == (21.0, 3.25, 9.0)
-        assert cbm.k3_mps2 == load_gain_table()['dry'].k3_mps2  # still the table's dry entry
+        assert cbm.k3_mps2 == load_gain_table()['wet'].k3_mps2  # auto: starts at the wet entry
         assert node.fault_monitor.settings.fault_recovery_samples == 7
     finally:
         node.destroy_node()

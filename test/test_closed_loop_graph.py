@@ -1,9 +1,12 @@
-"""Closed loop on the node graph: plant, sensor, actuator and cbm as separate processes, sim time.
+"""Closed loop on the node graph: plant, sensors, actuator and cbm as separate processes, sim time.
 
-On wet, ABS on (the shipped gain table) keeps the slip away from -1 and stops shorter than ABS off,
-which locks the wheel; on dry at 70 bar the controller never releases (thesis section 3.3.1).
-Thesis comparison: the ideal wheel-speed sensor the round-1 gains were tuned with and the
-single-wheel model (the defaults are the tone wheel and the two-wheel pitch model).
+The bike controller as a bike gets it: tone wheels on both wheels, the surface not given
+(``surface: auto``): on wet it keeps the wheel turning and stops shorter than ABS off (on the
+single-wheel model, issue 9's yardstick: in the two-wheel model an ABS-off stop that pitches over
+ends early). Thesis comparison (labelled so): ``mode: thesis`` with the round-1 gain table, the ideal
+sensor it was tuned with and the single-wheel model: on wet ABS on keeps the slip away from -1 and
+stops shorter than ABS off, which locks the wheel; on dry at 70 bar the controller never releases
+(thesis section 3.3.1).
 """
 
 import numpy as np
@@ -21,11 +24,32 @@ def default_scenario():
 
 
 def run(scenario, controller, tmp_path):
+    """Thesis comparison: mode thesis, ideal sensor."""
     return run_graph_episode(
         EpisodeRequest(
-            scenario, controller=controller, log_dir=tmp_path / controller, sensor_mode='ideal'
+            scenario,
+            controller=controller,
+            log_dir=tmp_path / controller,
+            sensor_mode='ideal',
+            controller_parameters={'mode': 'thesis'},
         )
     )
+
+
+def test_bike_controller_on_wet_with_tone_wheels_and_no_surface(default_scenario, tmp_path):
+    wet = default_scenario.with_changes(surface='wet')
+    on = run_graph_episode(
+        EpisodeRequest(
+            wet,
+            controller='cbm',
+            log_dir=tmp_path / 'bike',
+            controller_parameters={'surface': 'auto'},
+        )
+    )
+    off = run_graph_episode(EpisodeRequest(wet, controller='none', log_dir=tmp_path / 'off'))
+    assert off.kpis['locked']
+    assert on.kpis['stopped'] and not on.kpis['locked'] and np.min(on.trace['slip']) > -0.9
+    assert on.braking_distance_m < off.braking_distance_m
 
 
 def test_wet_abs_on_keeps_the_wheel_turning_and_stops_shorter(default_scenario, tmp_path):

@@ -120,6 +120,9 @@ def test_simulate_json_has_the_documented_keys(capsys):
         'release_cycles',
         'peak_fx_n',
         'mean_decel_mps2',
+        'near_lock_time_s',
+        'locked_time_s',
+        'friction_estimate_final',
         'scenario',
     ):
         assert key in result
@@ -129,9 +132,13 @@ def test_simulate_json_has_the_documented_keys(capsys):
 
 
 def test_simulate_uses_the_gain_table_and_explicit_gains(capsys):
-    assert simulate.main(['--surface', 'snow', '--json']) == 0
+    assert simulate.main(['--surface', 'snow', '--gains', 'snow', '--json']) == 0
     table_run = json.loads(capsys.readouterr().out)
     assert table_run['scenario']['k1_mps2'] == load_gain_table()['snow'].k1_mps2
+    assert (
+        table_run['scenario']['mode'] == 'bike' and table_run['scenario']['sensor'] == 'tone_wheel'
+    )
+    assert 0.05 <= table_run['friction_estimate_final'] <= 1.0
     assert simulate.main(['--surface', 'snow', '--k1', '20', '--k2', '0.03', '--json']) == 0
     explicit = json.loads(capsys.readouterr().out)
     assert explicit['scenario']['k3_mps2'] == 20.0
@@ -144,6 +151,8 @@ def test_simulate_uses_the_gain_table_and_explicit_gains(capsys):
         (['--surface', 'ice', '--k1', '-5'], 'k1_mps2'),
         (['--initial-speed-kmh', '5', '--stop-speed-kmh', '8'], 'stop_speed_kmh'),
         (['--window-s', '-1'], 'window-s'),
+        (['--mu-jump', 'two:ice'], 'mu jump'),
+        (['--abs', 'off', '--k1', '20'], 'CBM gains'),
     ],
 )
 def test_simulate_bad_values_give_one_clear_line(argv, fragment, capsys):

@@ -24,6 +24,7 @@ TRAIN_ROADS = (('flat', 0), ('A', 0), ('A', 1), ('A', 2))
 
 
 def main() -> None:
+    """Run the grid for each surface and print the five best entries."""
     parser = argparse.ArgumentParser()
     parser.add_argument('--surfaces', default='dry,wet,snow,ice')
     parser.add_argument('--k1', default='6,9,12,16,20,25,32,40,50,64')
@@ -34,12 +35,15 @@ def main() -> None:
     k1s = [float(v) for v in args.k1.split(',')]
     delays = [float(v) for v in args.delay.split(',')]
     for surface in args.surfaces.split(','):
-        scenarios = [base.with_changes(surface=surface, road_class=r, seed=s) for r, s in TRAIN_ROADS]
+        scenarios = [
+            base.with_changes(surface=surface, road_class=r, seed=s) for r, s in TRAIN_ROADS
+        ]
         params = load_controller_settings(surface=surface).controller_params('cbm')
         grid = list(itertools.product(k1s, delays))
         controllers = [
             dataclasses.replace(
-                params, cbm=dataclasses.replace(params.cbm, k1_mps2=k1, k3_mps2=k1, release_delay_s=d)
+                params,
+                cbm=dataclasses.replace(params.cbm, k1_mps2=k1, k3_mps2=k1, release_delay_s=d),
             )
             for k1, d in grid
         ]
@@ -49,13 +53,18 @@ def main() -> None:
         distance = result.braking_distance_m.reshape(len(scenarios), len(grid))
         near = result.kpis[:, 8].reshape(len(scenarios), len(grid))
         score = distance.mean(axis=0) + 20.0 * near.mean(axis=0)
-        off = runner.run(scenarios, [load_controller_settings(surface=surface).controller_params('none')])
+        off = runner.run(
+            scenarios, [load_controller_settings(surface=surface).controller_params('none')]
+        )
         order = np.argsort(score)
         print(f'{surface}: ABS off mean {off.braking_distance_m.mean():.3f} m')
         for k in order[:5]:
             k1, d = grid[k]
-            print(f'  k1 {k1:6.2f} delay {d:.3f}  score {score[k]:.3f}  mean {distance[:, k].mean():.3f}'
-                  f'  worst {distance[:, k].max():.3f}  near-lock {near[:, k].mean():.3f} s')
+            print(
+                f'  k1 {k1:6.2f} delay {d:.3f}  score {score[k]:.3f}'
+                f'  mean {distance[:, k].mean():.3f}'
+                f'  worst {distance[:, k].max():.3f}  near-lock {near[:, k].mean():.3f} s'
+            )
 
 
 if __name__ == '__main__':

@@ -12,9 +12,10 @@ of the tyre's force peak (scheduled on the friction estimate like the gains: wet
 has recovered above ``net_recover_factor`` times the peak slip and at least ``net_min_release_s``
 has passed. Before that, a slip beyond ``net_hold_factor`` times the peak slip turns APPLY into
 HOLD: the pressure stops rising where the tyre is at its peak, which matters where the wheel's
-deceleration grows too slowly for a P boundary (snow and ice: a flat, wide force peak). And a CBM release while the slip is still within
-``release_gate_factor`` times the peak slip (the tyre on the stable side of its peak: a road bump
-or sensor noise moved the wheel, not a run-away) becomes HOLD (mixed slip-deceleration logic).
+deceleration grows too slowly for a P boundary (snow and ice: a flat, wide force peak). And a CBM
+release while the slip is still within ``release_gate_factor`` times the peak slip (the tyre on the
+stable side of its peak: a road bump or sensor noise moved the wheel, not a run-away) becomes HOLD
+(mixed slip-deceleration logic).
 
 **Lift-off protection** (Bosch eBike ABS's rear-wheel lift-off detection). With the front brake
 alone the rear wheel unloads completely at the deceleration
@@ -63,6 +64,7 @@ SUPERVISOR_STATE_DTYPE = np.dtype(
         ('net_since_s', np.float64),
         ('lift_release_until_s', np.float64),
         ('lift_active', np.bool_),  # the lift-off protection limits the pressure now
+        ('slip_hold', np.bool_),  # the pressure is held at the tyre's peak slip now
     ]
 )
 
@@ -129,12 +131,11 @@ def reset_supervisor(sup):
     sup.net_active = False
     sup.lift_release_until_s = -np.inf
     sup.lift_active = False
+    sup.slip_hold = False
 
 
 @njit
-def supervise(
-    sup, time_s, command, rear_ok, slip, peak_slip, decel_mps2, rear_accel_mps2, params
-):
+def supervise(sup, time_s, command, rear_ok, slip, peak_slip, decel_mps2, rear_accel_mps2, params):
     """Final valve command and the cause of a RELEASE it commands itself.
 
     Parameters
@@ -181,7 +182,8 @@ def supervise(
             and time_s - sup.net_since_s + 1e-9 >= params.net_min_release_s
         ):
             sup.net_active = False
-        if command == COMMAND_APPLY and slip < params.net_hold_factor * peak_slip:
+        sup.slip_hold = command == COMMAND_APPLY and slip < params.net_hold_factor * peak_slip
+        if sup.slip_hold:
             command = COMMAND_HOLD
         elif command == COMMAND_RELEASE and slip > params.release_gate_factor * peak_slip:
             command = COMMAND_HOLD

@@ -2,7 +2,11 @@
 
 Topics (names relative to the node's namespace, except ``/diagnostics``):
 
-* subscribes ``wheel/speed`` (ebike_abs_msgs/WheelSpeed, sensor-data QoS);
+* subscribes ``wheel/speed`` (ebike_abs_msgs/WheelSpeed, sensor-data QoS) and, optionally,
+  ``rear_wheel/speed`` (same type and QoS): each front sample is paired with the newest rear
+  sample whose step is at most its own (the rear is published first in lock-step); without a
+  rear sample for ``rear_timeout_s`` the node runs front-only and says so
+  (``AbsStatus.rear_reference`` false);
 * publishes ``abs/valve_command`` (ebike_abs_msgs/ValveCommand, reliable, depth 10) for *every*
   sample, with the sample's ``header`` (stamp, frame) and ``step``: the plant's lock-step
   handshake matches commands to samples by them;
@@ -61,6 +65,7 @@ import math
 import re
 import sys
 import time
+from collections import deque
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -85,6 +90,7 @@ from ebike_abs_controller.commands import COMMAND_APPLY, COMMAND_NAMES, PHASE_FA
 from ebike_abs_controller.config import ConfigError, from_mapping
 from ebike_abs_controller.controller import (
     GAIN_NAMES,
+    MODES,
     Controller,
     ControllerParams,
     ControllerSettings,
@@ -116,13 +122,51 @@ from ebike_abs_controller.wheel_sample import sample_from_message, wheel_sample
 from ebike_abs_msgs.msg import AbsStatus, ValveCommand, WheelSpeed
 
 NODE_NAME = 'cbm'
+REAR_BUFFER = 8  # rear samples kept for pairing with the front sample of the same step
 STATUS_RATE_MIN_HZ = 0.1
 STATUS_RATE_MAX_HZ = 1000.0
 WATCHDOG_CHECKS_PER_TIMEOUT = 4  # the timeout is detected within 1.25 sensor_timeout_s
 
 DESCRIPTIONS = {
-    'surface': 'gain-table entry (and tyre, for the oracle) in use, e.g. dry, wet, snow, ice',
+    'mode': 'bike: the bike controller pipeline; thesis: table 3.1 alone, fixed surface',
+    'surface': 'auto (gains follow the friction estimate) or a gain-table entry: dry, wet, ...',
     'gain_table_file': "CBM gain table YAML ('' = installed config/cbm_gains.yaml)",
+    'thesis_gain_table_file': "mode thesis gain table ('' = installed cbm_gains_round1.yaml)",
+    'rear_wheel_radius_m': 'rear wheel radius, m (default: config/bike.yaml)',
+    'plausibility_max_rim_accel_mps2': 'largest plausible rim acceleration of a wheel, m/s^2',
+    'plausibility_max_speed_mps': 'largest plausible rim speed, m/s',
+    'plausibility_tolerance_mps': 'quantisation allowance of the plausibility gate, m/s',
+    'plausibility_fault_after_s': 'implausible this long: fault (APPLY), s',
+    'plausibility_recovery_s': 'plausible this long after a fault: cleared, s',
+    'edge_window_s': 'tone-wheel edges of this last stretch are fitted (front), s',
+    'rear_edge_window_s': 'tone-wheel edges of this last stretch are fitted (rear), s',
+    'ideal_window_s': 'ideal-sensor samples of this last stretch are fitted, s',
+    'edge_min_points': 'at least this many edge measurements are fitted',
+    'edge_consistency_fraction': 'an edge off the fitted line by more than this fraction ...',
+    'edge_consistency_accel_mps2': '... plus this rim acceleration x period is held back, m/s^2',
+    'edge_overdue_factor': 'tooth periods without an edge before pitch/tau enters the fit',
+    'decel_filter_s': 'time constant of the bike-deceleration low-pass, s',
+    'grip_fraction': 'front-only: the front wheel grips above this fraction of v_ref',
+    'friction_initial': 'friction estimate before the first release',
+    'friction_min': 'lowest friction estimate',
+    'friction_max': 'highest friction estimate',
+    'friction_runaway_margin': 'friction estimate = this x mu(a) at the peak (run-away, hold)',
+    'friction_evaluation_delay_s': 'a run-away is evaluated this long after it (filter lag), s',
+    'friction_probe_delay_s': 'no run-away this long: the estimate probes upward, s',
+    'friction_probe_rate_per_s': 'upward probing rate of the friction estimate, 1/s',
+    'slip_safety_net': 'release on a slip beyond factor x peak slip (rear reference only)',
+    'slip_safety_net_factor': 'safety-net threshold, multiple of the scheduled peak slip',
+    'slip_safety_net_time_s': 'slip beyond the threshold this long: RELEASE, s',
+    'slip_safety_net_recover_factor': 'safety-net release ends above this x the peak slip',
+    'slip_safety_net_min_release_s': 'shortest safety-net release, s',
+    'slip_safety_net_hold_factor': 'slip beyond this x the peak slip turns APPLY into HOLD',
+    'slip_release_gate_factor': 'a CBM release within this x the peak slip becomes HOLD',
+    'lift_off_protection': 'limit the front pressure so the rear wheel stays down',
+    'lift_off_hold_fraction': 'HOLD at this fraction of the pitch limit g (1-lambda) L / h',
+    'lift_off_release_fraction': 'RELEASE at this fraction of the pitch limit',
+    'lift_off_rear_drop_mps2': 'rear wheel decelerating this much less than the bike: lifting',
+    'lift_off_release_s': 'release after a rear-wheel lift cue, s',
+    'rear_timeout_s': 'no rear sample for this long: front-only (rear absent), s',
     'tyre_table_file': "tyre coefficient YAML ('' = installed config/tyres.yaml)",
     'k1_mps2': 'P1/P3 threshold -omega_dot R > k1, m/s^2 (unset: from the gain table)',
     'k3_mps2': 'R3 threshold omega_dot R > k3, m/s^2 (unset: from the gain table)',
@@ -159,7 +203,46 @@ FAULT_DEADLINE_MISSED = int(AbsStatus.FAULT_DEADLINE_MISSED)
 START_UP_SETTINGS = (DeadlineSettings, HotPathSettings)  # read-only parameters
 WARM_UP_SAMPLES = 200
 WARM_UP_DECELERATION_MPS2 = 150.0  # beyond every k1 of the gain table: releases in the warm-up
+BIKE_SETTINGS = (
+    'mode',
+    'thesis_gain_table_file',
+    'rear_wheel_radius_m',
+    'plausibility_max_rim_accel_mps2',
+    'plausibility_max_speed_mps',
+    'plausibility_tolerance_mps',
+    'plausibility_fault_after_s',
+    'plausibility_recovery_s',
+    'edge_window_s',
+    'rear_edge_window_s',
+    'ideal_window_s',
+    'edge_min_points',
+    'edge_consistency_fraction',
+    'edge_consistency_accel_mps2',
+    'edge_overdue_factor',
+    'decel_filter_s',
+    'grip_fraction',
+    'friction_initial',
+    'friction_min',
+    'friction_max',
+    'friction_runaway_margin',
+    'friction_evaluation_delay_s',
+    'friction_probe_delay_s',
+    'friction_probe_rate_per_s',
+    'slip_safety_net',
+    'slip_safety_net_factor',
+    'slip_safety_net_time_s',
+    'slip_safety_net_recover_factor',
+    'slip_safety_net_min_release_s',
+    'slip_safety_net_hold_factor',
+    'slip_release_gate_factor',
+    'lift_off_protection',
+    'lift_off_hold_fraction',
+    'lift_off_release_fraction',
+    'lift_off_rear_drop_mps2',
+    'lift_off_release_s',
+)
 CBM_SETTINGS = (
+    *BIKE_SETTINGS,
     'surface',
     'gain_table_file',
     *GAIN_NAMES,
@@ -176,7 +259,7 @@ CBM_SETTINGS = (
 )
 # node parameters that are the fields of FaultSettings
 FAULT_PARAMETERS = tuple(field.name for field in dataclasses.fields(FaultSettings))
-CHOICES = {'p_boundary': P_BOUNDARIES}
+CHOICES = {'p_boundary': P_BOUNDARIES, 'mode': MODES}
 
 
 @dataclass(frozen=True)
@@ -343,10 +426,10 @@ class AbsControllerNode(Node):
             if name in GAIN_NAMES or name == 'r_boundaries':
                 continue  # declared by _declare_special
             default = getattr(defaults, name)
-            if name == 'wheel_radius_m':
+            if name in ('wheel_radius_m', 'rear_wheel_radius_m'):
                 if default is None:
-                    default = load_bike_params().vehicle.wheel_radius_m
-                bounds = _bounds(CbmParams, name)
+                    default = getattr(load_bike_params().vehicle, name)
+                bounds = _bounds(CbmParams, 'wheel_radius_m')
             elif isinstance(default, str):
                 bounds = (None, None)
             else:
@@ -564,10 +647,18 @@ class AbsControllerNode(Node):
     def _now_s(self) -> float:
         return self.get_clock().now().nanoseconds * 1e-9
 
-    def _answer(self, header: Header, step: int, front: np.ndarray, true_slip: float) -> None:
+    def _answer(
+        self,
+        header: Header,
+        step: int,
+        front: np.ndarray,
+        true_slip: float,
+        rear: np.ndarray | None = None,
+    ) -> None:
         """Answer one sample with a ValveCommand (see the module docstring).
 
-        ``front``: the (1,) WHEEL_SAMPLE_DTYPE array of the sample.
+        ``front``: the (1,) WHEEL_SAMPLE_DTYPE array of the sample; ``rear``: the rear wheel's
+        sample paired with it (None: no rear stream).
         """
         receipt_s = time.time()
         omega_radps = float(front[0]['speed_radps'])
@@ -583,7 +674,7 @@ class AbsControllerNode(Node):
             self._failsafe_step = None
         stamp_s = stamp_seconds(header.stamp)
         if self._monitor.check_sample(stamp_s, omega_radps, valid, self._now_s()):
-            self._controller.step(stamp_s, front, true_slip=true_slip)
+            self._controller.step(stamp_s, front, rear, true_slip=true_slip)
             if valid:
                 self._last_speed_radps = omega_radps
         else:
@@ -625,7 +716,14 @@ class AbsControllerNode(Node):
         self._report_fault_change()
 
     def _fault(self) -> tuple[int, str]:
-        """The active fault (code, text): the stream's first, else the deadline's."""
+        """The active fault (code, text): the stream's first, the plausibility gate's, else the
+        deadline's.
+        """
+        if not self._monitor.faulted and self._controller.implausible_fault:
+            return (
+                int(AbsStatus.FAULT_IMPLAUSIBLE_SAMPLE),
+                'wheel-speed samples stay implausible (speed change beyond what a wheel can do)',
+            )
         if self._monitor.faulted or not self._deadline.faulted:
             return self._monitor.fault_code, self._monitor.fault_text
         settings = self._deadline.settings
@@ -671,18 +769,30 @@ class AbsControllerNode(Node):
     def phase(self) -> int:
         """AbsStatus phase: FAULT while a fault is active, else the controller's."""
         faulted = self._monitor.faulted or self._deadline.faulted
-        return PHASE_FAULT if faulted else self._controller.phase
+        return (
+            PHASE_FAULT if faulted or self._controller.implausible_fault else self._controller.phase
+        )
 
     def _status(self) -> AbsStatus:
         controller, monitor = self._controller, self._monitor
         fault_code, fault_text = self._fault()
+        surface = controller.surface or str(self.get_parameter('surface').value)
         return AbsStatus(
             header=Header(stamp=self.get_clock().now().to_msg()),
             phase=self.phase,
             fault_code=fault_code,
             fault_text=fault_text,
             deadline_miss_count=self._deadline.miss_count,
-            surface=str(self.get_parameter('surface').value),
+            surface=surface,
+            mode=controller.params.mode if controller.params.kind == 'cbm' else '',
+            rear_reference=controller.rear_reference,
+            friction_estimate=controller.friction_estimate,
+            reference_speed_mps=controller.reference_speed_mps,
+            slip_estimate=controller.slip_estimate,
+            bike_deceleration_mps2=controller.bike_deceleration_mps2,
+            last_release_cause=controller.last_release_cause,
+            lift_off_protection_active=controller.lift_off_protection_active,
+            implausible_sample_count=controller.implausible_sample_count,
             wheel_speed_radps=self._last_speed_radps,
             wheel_deceleration_mps2=controller.wheel_deceleration_mps2,
             wheel_jerk_radps3=controller.omega_ddot_radps3,
@@ -695,7 +805,7 @@ class AbsControllerNode(Node):
 
     def _diagnostics(self, status: AbsStatus) -> DiagnosticArray:
         deadline = self._deadline.statistics()
-        if self._monitor.faulted or self._deadline.faulted:
+        if status.phase == PHASE_FAULT:
             level, message = DiagnosticStatus.ERROR, f'fail-safe APPLY: {status.fault_text}'
         elif self._last_step is None:
             level, message = DiagnosticStatus.WARN, 'no wheel-speed sample received yet'
@@ -709,6 +819,11 @@ class AbsControllerNode(Node):
             level, message = DiagnosticStatus.OK, f'phase {PHASE_NAMES[status.phase]}'
         values = {
             'controller': self._controller.params.kind,
+            'mode': status.mode,
+            'rear_reference': str(status.rear_reference),
+            'friction_estimate': f'{status.friction_estimate:.3f}',
+            'slip_estimate': f'{status.slip_estimate:.3f}',
+            'implausible_sample_count': str(status.implausible_sample_count),
             'phase': PHASE_NAMES[status.phase],
             'fault': fault_name(status.fault_code),
             'surface': status.surface,
@@ -763,14 +878,59 @@ class CbmNode(AbsControllerNode):
     """
 
     def __init__(self, **node_options: Any) -> None:
-        super().__init__(NODE_NAME, CBM_SETTINGS, [], **node_options)
+        rear_timeout = ParameterSpec(
+            'rear_timeout_s',
+            float(load_ros_parameters().get('rear_timeout_s', 0.05)),
+            DESCRIPTIONS['rear_timeout_s'],
+            0.001,
+            10.0,
+        )
+        super().__init__(NODE_NAME, CBM_SETTINGS, [rear_timeout], **node_options)
+        # the newest rear samples: (step, arrival time on the node clock, (1,) sample array)
+        self._rear_samples: deque[tuple[int, float, np.ndarray]] = deque(maxlen=REAR_BUFFER)
+        self._rear_present = False
         self.create_subscription(
             WheelSpeed, 'wheel/speed', self._on_wheel_speed, qos_profile_sensor_data
         )
+        self.create_subscription(
+            WheelSpeed, 'rear_wheel/speed', self._on_rear_wheel_speed, qos_profile_sensor_data
+        )
+
+    def _on_rear_wheel_speed(self, sample: WheelSpeed) -> None:
+        rear = wheel_sample(0.0, valid=False)
+        sample_from_message(sample, rear)
+        self._rear_samples.append((int(sample.step), self._now_s(), rear))
+
+    def _rear_for(self, step: int) -> np.ndarray | None:
+        """The rear sample paired with front step ``step``, or None (absent or stale).
+
+        The newest rear sample with a step at most the front's (in lock-step the rear is
+        published before the front of the same step), else the newest; none younger than
+        ``rear_timeout_s`` on the node clock: the rear stream is absent.
+        """
+        timeout_s = float(self.get_parameter('rear_timeout_s').value)
+        now_s = self._now_s()
+        chosen = None
+        for rear_step, arrived_s, rear in reversed(self._rear_samples):
+            if now_s - arrived_s > timeout_s:
+                break
+            if chosen is None or rear_step <= step:
+                chosen = rear
+                if rear_step <= step:
+                    break
+        present = chosen is not None
+        if present != self._rear_present:
+            self._rear_present = present
+            if present:
+                self.get_logger().info('rear wheel-speed stream present: rear reference speed')
+            else:
+                self.get_logger().warning('no rear wheel-speed stream: front-only reference speed')
+        return chosen
 
     def _on_wheel_speed(self, sample: WheelSpeed) -> None:
         sample_from_message(sample, self._front_sample)
-        self._answer(sample.header, sample.step, self._front_sample, math.nan)
+        rear = self._rear_for(int(sample.step))
+        self._answer(sample.header, sample.step, self._front_sample, math.nan, rear)
 
 
 def fault_name(code: int) -> str:

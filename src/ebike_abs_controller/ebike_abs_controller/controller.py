@@ -213,7 +213,11 @@ CONTROLLER_STATE_DTYPE = np.dtype(
     [
         ('thesis_estimator', np.float64, (ESTIMATOR_STATE_COUNT,)),  # round 1's estimator
         ('thesis_cbm', np.float64, (CBM_STATE_COUNT,)),  # the table-3.1 state machine
-        ('working_cbm', np.float64, (CBM_PARAM_COUNT,)),  # bike: CBM parameters with scheduled gains
+        (
+            'working_cbm',
+            np.float64,
+            (CBM_PARAM_COUNT,),
+        ),  # bike: CBM parameters with scheduled gains
         ('front_gate', GATE_STATE_DTYPE),
         ('rear_gate', GATE_STATE_DTYPE),
         ('front', EDGE_STATE_DTYPE),
@@ -241,8 +245,11 @@ class BikePipeline:
     reference: ReferenceParams
     friction: FrictionParams
     supervisor: SupervisorParams
-    schedule: np.ndarray = field(repr=False)  # 0-d SCHEDULE_PARAMS_DTYPE record
+    # 0-d SCHEDULE_PARAMS_DTYPE record, built from the fields below (compared through them)
+    schedule: np.ndarray = field(repr=False, compare=False)
     entries: tuple[tuple[str, float, SurfaceGains], ...] = ()  # the schedule's entries
+    schedule_auto: bool = True  # the gains follow the friction estimate
+    fixed_surface: str = ''  # the surface whose entry is used without auto
     rear_radius_m: float = 0.0
 
 
@@ -351,7 +358,7 @@ class ControllerSettings:
     friction_min: float = bounded(0.0, 2.0, strict_min=True)
     friction_max: float = bounded(0.0, 2.0, strict_min=True)
     friction_runaway_margin: float = bounded(0.5, 2.0)
-    friction_peak_hold_s: float = bounded(0.0, 1.0)
+    friction_evaluation_delay_s: float = bounded(0.0, 1.0)
     friction_probe_delay_s: float = bounded(0.0, 10.0)
     friction_probe_rate_per_s: float = bounded(0.0, 100.0)
     # slip safety net and lift-off protection
@@ -436,9 +443,7 @@ class ControllerSettings:
             if auto:
                 entries = schedule_entries(table, tyres)
                 # the entry the schedule starts from: nearest to the initial friction estimate
-                entry = gains_for_surface(
-                    nearest_entry(entries, self.friction_initial), table
-                )
+                entry = gains_for_surface(nearest_entry(entries, self.friction_initial), table)
             else:
                 entry = gains_for_surface(self.surface, table)
             gains = {
@@ -447,7 +452,9 @@ class ControllerSettings:
             }
         bike_params = load_bike_params()
         vehicle = bike_params.vehicle
-        radius_m = self.wheel_radius_m if self.wheel_radius_m is not None else vehicle.wheel_radius_m
+        radius_m = (
+            self.wheel_radius_m if self.wheel_radius_m is not None else vehicle.wheel_radius_m
+        )
         rear_radius_m = self.rear_wheel_radius_m
         if rear_radius_m is None:
             rear_radius_m = vehicle.rear_wheel_radius_m
@@ -511,7 +518,7 @@ class ControllerSettings:
             mu_min=self.friction_min,
             mu_max=self.friction_max,
             runaway_margin=self.friction_runaway_margin,
-            peak_hold_s=self.friction_peak_hold_s,
+            evaluation_delay_s=self.friction_evaluation_delay_s,
             probe_delay_s=self.friction_probe_delay_s,
             probe_rate_per_s=self.friction_probe_rate_per_s,
         )
@@ -540,6 +547,8 @@ class ControllerSettings:
             supervisor=supervisor,
             schedule=schedule_record(table, tyres, schedule_auto, '' if auto else self.surface),
             entries=tuple(schedule_entries(table, tyres)),
+            schedule_auto=schedule_auto,
+            fixed_surface='' if auto else self.surface,
             rear_radius_m=float(rear_radius_m),
         )
 
@@ -720,7 +729,14 @@ def _bike_step(row, time_s, front, rear, params):
     if supervisor_cause != CAUSE_NONE:
         cause = supervisor_cause
     runaway = runaway or (row.supervisor.net_active and not net_was_active)
-    update_friction(row.friction, time_s, row.reference.decel_mps2, runaway, params.friction)
+    update_friction(
+        row.friction,
+        time_s,
+        row.reference.decel_mps2,
+        runaway,
+        row.supervisor.slip_hold and final == COMMAND_HOLD,
+        params.friction,
+    )
     if reference_mps < params.cbm[BP_MIN_ACTIVE_SPEED_MPS]:
         reset_supervisor(row.supervisor)
         return COMMAND_APPLY, PHASE_PASSIVE, CAUSE_NONE

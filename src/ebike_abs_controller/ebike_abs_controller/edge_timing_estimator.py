@@ -30,9 +30,10 @@ back for one edge. If the next one is back on the line, the held one was a glitc
 if the two held periods add up to one that is on the line, they were one period split by a doubled
 edge and enter as that one; if the next one departs too, the wheel really changed speed and both
 enter. Glitches come alone: a second glitch decision right after one (no consistent edge between
-them) means the line is out of date (a wheel spinning up after a lock changes speed faster than
-the line follows), and the line restarts from the two newest measurements. A real change is thus seen at most one tooth period later, a single glitch never. A held
-edge is also released into the fit when no further edge comes for ``overdue_factor`` periods.
+them) means the line is out of date (a wheel spinning up after a lock changes speed faster than the
+line follows), and the line restarts from the two newest measurements. A real change is thus seen at
+most one tooth period later, a single glitch never. A held edge is also released into the fit when
+no further edge comes for ``overdue_factor`` periods.
 
 Ideal sensor (``teeth_per_revolution`` = 0, the thesis's clean signal): every valid sample is a
 point ``(t_sample, omega)`` and the line is fitted to those of the last ``ideal_window_s``.
@@ -342,8 +343,13 @@ def update_estimate(est, time_s, sample, radius_m, params):
         refit = True
     overdue = est.last_period_s > 0.0 and silent_s > params.overdue_factor * est.last_period_s
     if overdue:
-        _fit(est, params.window_s, params.min_points, est.last_edge_s + 0.5 * silent_s,
-             pitch_rad / silent_s)
+        _fit(
+            est,
+            params.window_s,
+            params.min_points,
+            est.last_edge_s + 0.5 * silent_s,
+            pitch_rad / silent_s,
+        )
     elif refit:
         _fit(est, params.window_s, params.min_points, np.inf, 0.0)
     omega_now = max(_line_at(est, time_s), 0.0)

@@ -12,13 +12,17 @@ The estimate ``mu_hat``, re-estimated at every sample:
 
 * never stays below what the road is delivering now: ``mu_hat >= mu(a)`` (a low -> high jump
   raises it as soon as the bike decelerates harder than the estimate allows);
-* at every run-away (a release starting: P boundary or slip safety net) it becomes
-  ``runaway_margin`` times the largest ``mu(a)`` of the last ``peak_hold_s`` (and of the next
-  ``peak_hold_s``, as the measured deceleration lags the tyre force): the peak just passed. A
-  high -> low jump is therefore caught at the first release on the new surface;
-* after ``probe_delay_s`` without a run-away it rises at ``probe_rate_per_s``: the schedule
-  probes upward, so that after a low -> high jump it does not keep ice pressure on a wet road
-  while the bike decelerates only as hard as the low estimate lets it;
+* at every run-away (a release starting: P boundary or slip safety net) the tyre has just passed
+  its force peak. The measured deceleration lags the tyre force (the rear wheel's estimator
+  window and the low-pass, about ``evaluation_delay_s``), so ``evaluation_delay_s`` after the
+  run-away ``mu_hat`` becomes ``runaway_margin mu(a)``: the peak just passed, measured at its own
+  instant. A high -> low jump is therefore caught at the first release on the new surface (that
+  release's deceleration is the new surface's, not the old one's still in the filters);
+* while the slip controller holds the pressure at the tyre's peak slip (``at_peak``), the tyre
+  delivers its peak: ``mu_hat = runaway_margin mu(a)``;
+* after ``probe_delay_s`` without either it rises at ``probe_rate_per_s``: the schedule probes
+  upward, so that after a low -> high jump it does not keep ice pressure on a wet road while the
+  bike decelerates only as hard as the low estimate lets it;
 * it stays within ``[mu_min, mu_max]``.
 
 State: one record of :data:`FRICTION_STATE_DTYPE` per episode; parameters: a record of
@@ -40,8 +44,9 @@ FRICTION_STATE_DTYPE = np.dtype(
         ('started', np.bool_),
         ('mu_hat', np.float64),  # the estimate
         ('mu_now', np.float64),  # mu(a) at the last sample
-        ('recent_peak_mu', np.float64),  # largest mu(a) of the last peak_hold_s (decaying)
-        ('last_runaway_s', np.float64),
+        ('evaluation_pending', np.bool_),  # a run-away waits for its evaluation
+        ('evaluation_time_s', np.float64),  # when
+        ('last_runaway_s', np.float64),  # last run-away or peak evidence (probing waits for it)
         ('time_s', np.float64),
     ]
 )
@@ -56,7 +61,7 @@ FRICTION_PARAMS_DTYPE = np.dtype(
         ('mu_min', np.float64),
         ('mu_max', np.float64),
         ('runaway_margin', np.float64),
-        ('peak_hold_s', np.float64),
+        ('evaluation_delay_s', np.float64),
         ('probe_delay_s', np.float64),
         ('probe_rate_per_s', np.float64),
     ]
@@ -75,7 +80,7 @@ class FrictionParams:
     mu_min: float = bounded(0.0, 2.0, strict_min=True)
     mu_max: float = bounded(0.0, 2.0, strict_min=True)
     runaway_margin: float = bounded(0.5, 2.0)
-    peak_hold_s: float = bounded(0.0, 1.0)
+    evaluation_delay_s: float = bounded(0.0, 1.0)
     probe_delay_s: float = bounded(0.0, 10.0)
     probe_rate_per_s: float = bounded(0.0, 100.0)
 
@@ -101,7 +106,7 @@ def friction_at(decel_mps2, params):
 
 
 @njit
-def update_friction(fr, time_s, decel_mps2, runaway, params):
+def update_friction(fr, time_s, decel_mps2, runaway, at_peak, params):
     """Update the estimate at one sample; returns ``mu_hat``.
 
     Parameters
@@ -114,29 +119,35 @@ def update_friction(fr, time_s, decel_mps2, runaway, params):
         Bike deceleration estimate (positive when braking).
     runaway : bool
         A release started at this sample (the front wheel runs away).
+    at_peak : bool
+        The pressure is held at the tyre's peak slip (the tyre delivers its peak friction).
     params : record of FRICTION_PARAMS_DTYPE
     """
     if not fr.started:
         fr.started = True
         fr.mu_hat = params.initial_mu
-        fr.recent_peak_mu = 0.0
+        fr.evaluation_pending = False
         fr.last_runaway_s = time_s
         fr.time_s = time_s
     elapsed_s = max(time_s - fr.time_s, 0.0)
     fr.time_s = time_s
     mu_now = friction_at(decel_mps2, params)
     fr.mu_now = mu_now
-    if params.peak_hold_s > 0.0:
-        fr.recent_peak_mu -= fr.recent_peak_mu * min(elapsed_s / params.peak_hold_s, 1.0)
-    fr.recent_peak_mu = max(fr.recent_peak_mu, mu_now)
-    mu = fr.mu_hat
     if runaway:
-        mu = params.runaway_margin * fr.recent_peak_mu
+        fr.evaluation_pending = True
+        fr.evaluation_time_s = time_s + params.evaluation_delay_s
+        fr.last_runaway_s = time_s
+    mu = fr.mu_hat
+    if fr.evaluation_pending:
+        if time_s + 1e-9 >= fr.evaluation_time_s:
+            fr.evaluation_pending = False
+            mu = params.runaway_margin * mu_now
+            fr.last_runaway_s = time_s
+    elif at_peak:
+        mu = params.runaway_margin * mu_now
         fr.last_runaway_s = time_s
     elif time_s - fr.last_runaway_s >= params.probe_delay_s:
         mu += params.probe_rate_per_s * elapsed_s
-    if time_s - fr.last_runaway_s <= params.peak_hold_s:
-        mu = max(mu, params.runaway_margin * mu_now)  # the measured peak arrives with some lag
     mu = max(mu, mu_now)
     fr.mu_hat = min(max(mu, params.mu_min), params.mu_max)
     return fr.mu_hat

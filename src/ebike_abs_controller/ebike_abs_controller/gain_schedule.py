@@ -4,10 +4,11 @@ Each entry of the gain table (``config/cbm_gains.yaml``, thesis table 3.4 format
 surface, and each surface has its peak friction, the Magic Formula's ``D`` in
 ``config/tyres.yaml`` (table 2.2: dry 1.0, wet 0.82, snow 0.3, ice 0.1). The schedule sorts the
 entries by that peak friction and interpolates ``k1``, ``k3`` and the R2 delay linearly in the
-friction estimate between the two neighbouring entries (clamped to the first and last entry
-outside them). With an explicit surface the schedule is off and the surface's entry is used as it
-is. The slip of each tyre's force peak is scheduled the same way (:func:`scheduled_peak_slip`,
-for the slip safety net). :func:`nearest_entry` names the entry the schedule is nearest to (``AbsStatus.surface``).
+friction estimate between the two neighbouring entries (clamped to the first and last entry outside
+them). With an explicit surface the schedule is off and the surface's entry is used as it is. The
+slip of each tyre's force peak is scheduled the same way (:func:`scheduled_peak_slip`, for the slip
+safety net). :func:`nearest_entry` names the entry the schedule is nearest to
+(``AbsStatus.surface``).
 
 Parameters: a record of :data:`SCHEDULE_PARAMS_DTYPE` (:func:`schedule_record`).
 """

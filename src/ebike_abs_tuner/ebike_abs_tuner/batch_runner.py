@@ -173,6 +173,7 @@ class BatchResult:
     kpis: np.ndarray  # (N, KPI_COUNT)
     traces: np.ndarray | None  # (N, T, TRACE_COUNT), rows past an episode's end are NaN
     scenarios: tuple[Scenario, ...]
+    controller_states: np.ndarray | None = None  # (N,) CONTROLLER_STATE_DTYPE at the end
 
     @property
     def braking_distance_m(self) -> np.ndarray:
@@ -367,6 +368,7 @@ class BatchRunner:
         steps = int(max_steps.max()) if record else 0
         traces = np.full((count, steps, TRACE_COUNT), np.nan) if record else np.zeros((0, 0, 0))
         kpis = np.zeros((count, KPI_COUNT))
+        controller_states = initial_controller_state(count)
         _run_batch(
             state,
             outputs,
@@ -374,7 +376,7 @@ class BatchRunner:
             initial_sensor_state(count),
             empty_samples(count),
             empty_samples(count),
-            initial_controller_state(count),
+            controller_states,
             initial_valve_state(count),
             surfaces,
             roads,
@@ -395,7 +397,7 @@ class BatchRunner:
             traces,
             record,
         )
-        return BatchResult(kpis, traces if record else None, tuple(scenarios))
+        return BatchResult(kpis, traces if record else None, tuple(scenarios), controller_states)
 
 
 def _pair(scenarios, controllers):

@@ -245,6 +245,9 @@ class EpisodeRequest:
     sensor_mode : str or None
         Wheel-speed sensor mode of both wheels (``tone_wheel``, or ``ideal`` for a thesis
         comparison); None: ``config/sensor.yaml`` (the tone wheel).
+    controller_parameters : mapping
+        Further parameters of the controller node, applied last (e.g. ``{'surface': 'auto'}``:
+        the controller is not told the surface; ``{'mode': 'thesis'}``: table 3.1 alone).
     """
 
     scenario: Scenario
@@ -258,6 +261,7 @@ class EpisodeRequest:
     wall_timeout_s: float | None = None
     namespace: str | None = None
     sensor_mode: str | None = None
+    controller_parameters: Mapping[str, ParameterValue] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if self.sensor_mode is not None and self.sensor_mode not in SENSOR_MODES:
@@ -493,6 +497,7 @@ def episode_launches(
     if request.controller == 'cbm':
         parameters.update({name: float(value) for name, value in request.gains.items()})
     parameters.update(controller.parameters)
+    parameters.update(request.controller_parameters)
     control = NodeLaunch(
         CONTROLLER_PACKAGE,
         controller.executable,

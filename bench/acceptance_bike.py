@@ -1,0 +1,159 @@
+"""Issue 9's acceptance table for the bike controller, on training and held-out roads.
+
+Tone-wheel sensors on both wheels, the surface not given (``surface: auto``), 25 -> 8 km/h,
+70 bar step. Training roads: the flat road and ISO 8608 class A seeds 0-2 (what the defaults were
+hand-tuned on, ``tools/grid_bike_gains.py``); held-out roads: classes A and B, seeds 100-104
+(``--held-out-seeds`` to change). Each row prints the bike controller against ABS off on the same
+roads: mean and worst distance, the worst ratio to ABS off, and the largest share of the stop
+time spent at slip < -0.5 and < -0.9, with the issue's target and whether it is met.
+
+Issue 9's targets are for the single-wheel model (no pitch), so this table runs with
+``lift_off_protection: false`` (issue 11: its pitch-safe bound replaces the wet target when the
+protection is on); ``--lift-off-protection`` runs it with the protection instead.
+
+    python bench/acceptance_bike.py                # about 2-4 minutes on 2 cores
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+
+import numpy as np
+
+from ebike_abs_controller.controller import load_controller_settings
+from ebike_abs_tuner.batch_runner import K_END_TIME_S, K_NEAR_LOCK_TIME_S, LOCK_SLIP, BatchRunner
+
+TRAIN_ROADS = (('flat', 0), ('A', 0), ('A', 1), ('A', 2))
+
+
+def held_out_roads(seeds: list[int]) -> tuple[tuple[str, int], ...]:
+    """Classes A and B on ``seeds``."""
+    return tuple((road, seed) for road in ('A', 'B') for seed in seeds)
+
+
+# (row name, surface, mu jumps, rear sensor, target text, check(bike, off) -> bool)
+def _rows():
+    def within(limit_m=None, near=None, locked=None, ratio=1.0):
+        def check(result, flat_distance):
+            ok = result['worst_ratio'] <= ratio + 1e-9
+            if limit_m is not None and flat_distance is not None:
+                ok = ok and flat_distance <= limit_m
+            if near is not None:
+                ok = ok and result['near_share'] <= near
+            if locked is not None:
+                ok = ok and result['locked_share'] <= locked
+            return ok
+
+        return check
+
+    rows = [
+        ('wet', 'wet', (), True, '<= 4.20 m flat, <= off, t(<-0.5) <= 5 %', within(4.20, 0.05)),
+        ('snow', 'snow', (), True, '<= 15.7 m flat, <= off, t(<-0.5) <= 10 %', within(15.7, 0.10)),
+        ('ice', 'ice', (), True, '<= off, t(<-0.9) <= 5 %', within(locked=0.05)),
+        ('dry', 'dry', (), True, 'within 1 % of off', within(ratio=1.01)),
+    ]
+    for first, second in (('wet', 'ice'), ('ice', 'wet')):
+        for at_m in (1.0, 2.0, 4.0):
+            rows.append(
+                (
+                    f'{first}->{second} at {at_m:g} m',
+                    first,
+                    ((at_m, second),),
+                    True,
+                    '<= off, t(<-0.9) <= 5 %',
+                    within(locked=0.05),
+                )
+            )
+    for surface in ('wet', 'snow', 'ice', 'dry'):
+        rows.append(
+            (
+                f'{surface} front-only',
+                surface,
+                (),
+                False,
+                '<= 1.01 x off, t(<-0.9) <= 20 %',
+                within(locked=0.20, ratio=1.01),
+            )
+        )
+    return rows
+
+
+def evaluate(runner, roads, surface, jumps, rear, bike, off):
+    """Distances and lock shares of the bike controller and ABS off on ``roads``."""
+    base = runner.model.simulation.default_scenario
+    scenarios = [
+        base.with_changes(
+            surface=surface, road_class=road, seed=seed, mu_jumps=jumps, rear_sensor=rear
+        )
+        for road, seed in roads
+    ]
+    on = runner.run(scenarios, [bike], record=True)
+    ref = runner.run(scenarios, [off])
+    period = runner.model.simulation.control_period_s
+    locked = np.array(
+        [
+            np.count_nonzero(on.trace(i)['relaxed_slip'] < LOCK_SLIP) * period
+            for i in range(len(roads))
+        ]
+    )
+    stop_time = on.kpis[:, K_END_TIME_S]
+    ratio = on.braking_distance_m / ref.braking_distance_m
+    flat = [i for i, (road, _) in enumerate(roads) if road == 'flat']
+    return {
+        'mean_m': float(on.braking_distance_m.mean()),
+        'worst_m': float(on.braking_distance_m.max()),
+        'off_mean_m': float(ref.braking_distance_m.mean()),
+        'worst_ratio': float(ratio.max()),
+        'near_share': float((on.kpis[:, K_NEAR_LOCK_TIME_S] / stop_time).max()),
+        'locked_share': float((locked / stop_time).max()),
+        'flat_m': float(on.braking_distance_m[flat[0]]) if flat else None,
+    }
+
+
+def main() -> None:
+    """Print the table."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument('--held-out-seeds', default='100,101,102,103,104')
+    parser.add_argument('--lift-off-protection', action='store_true')
+    parser.add_argument('--rows', default='', help='comma-separated row-name prefixes to run')
+    args = parser.parse_args()
+    held_out = held_out_roads([int(s) for s in args.held_out_seeds.split(',')])
+    runner = BatchRunner()
+    settings = load_controller_settings(lift_off_protection=args.lift_off_protection)
+    bike = settings.controller_params('cbm')
+    off = settings.controller_params('none')
+    wanted = [prefix for prefix in args.rows.split(',') if prefix]
+    print(
+        f'bike controller, tone wheels, surface auto, lift_off_protection '
+        f'{args.lift_off_protection}; train: {len(TRAIN_ROADS)} roads, held out: '
+        f'{len(held_out)} roads (A, B seeds {args.held_out_seeds})'
+    )
+    header = (
+        f'| {"scenario":<22} | {"target":<40} | {"train mean/worst [m]":>20} | '
+        f'{"off":>7} | {"x off":>5} | {"<-0.5":>5} | {"<-0.9":>5} | ok | '
+        f'{"held-out mean/worst [m]":>23} | {"off":>7} | {"x off":>5} | {"<-0.5":>5} | '
+        f'{"<-0.9":>5} | ok |'
+    )
+    print(header)
+    print('|' + '|'.join('-' * (len(part)) for part in header.split('|')[1:-1]) + '|')
+    for name, surface, jumps, rear, target, check in _rows():
+        if wanted and not any(name.startswith(prefix) for prefix in wanted):
+            continue
+        cells = []
+        for roads in (TRAIN_ROADS, held_out):
+            r = evaluate(runner, roads, surface, jumps, rear, bike, off)
+            flat = r['flat_m'] if roads is TRAIN_ROADS else None
+            ok = check(r, flat)
+            cells.append(
+                f'{r["mean_m"]:9.3f}/{r["worst_m"]:9.3f} | {r["off_mean_m"]:7.3f} | '
+                f'{r["worst_ratio"]:5.3f} | {100 * r["near_share"]:4.1f}% | '
+                f'{100 * r["locked_share"]:4.1f}% | {"yes" if ok else "NO ":<3}'
+            )
+        print(f'| {name:<22} | {target:<40} | ' + ' | '.join(cells) + ' |', flush=True)
+    if not math.isfinite(0.0):
+        raise SystemExit(1)
+
+
+if __name__ == '__main__':
+    main()

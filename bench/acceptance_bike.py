@@ -7,9 +7,11 @@ hand-tuned on, ``tools/grid_bike_gains.py``); held-out roads: classes A and B, s
 roads: mean and worst distance, the worst ratio to ABS off, and the largest share of the stop
 time spent at slip < -0.5 and < -0.9, with the issue's target and whether it is met.
 
-Issue 9's targets are for the single-wheel model (no pitch), so this table runs with
-``lift_off_protection: false`` (issue 11: its pitch-safe bound replaces the wet target when the
-protection is on); ``--lift-off-protection`` runs it with the protection instead.
+Issue 9's targets are for the single-wheel model (no pitch; ``--model two_wheel`` to change), so
+this table runs with ``lift_off_protection: false`` (issue 11: its pitch-safe bound replaces the
+wet target when the protection is on); ``--lift-off-protection`` runs it with the protection
+instead. A second table (issue 11) runs dry and wet on the two-wheel model, flat road, with the
+protection on and off and ABS off: distance, pitch-over, largest rear lift.
 
     python bench/acceptance_bike.py                # about 2-4 minutes on 2 cores
 """
@@ -17,12 +19,18 @@ protection is on); ``--lift-off-protection`` runs it with the protection instead
 from __future__ import annotations
 
 import argparse
-import math
 
 import numpy as np
 
 from ebike_abs_controller.controller import load_controller_settings
-from ebike_abs_tuner.batch_runner import K_END_TIME_S, K_NEAR_LOCK_TIME_S, LOCK_SLIP, BatchRunner
+from ebike_abs_tuner.batch_runner import (
+    K_END_TIME_S,
+    K_MAX_REAR_LIFT_M,
+    K_NEAR_LOCK_TIME_S,
+    K_PITCH_OVER,
+    LOCK_SLIP,
+    BatchRunner,
+)
 
 TRAIN_ROADS = (('flat', 0), ('A', 0), ('A', 1), ('A', 2))
 
@@ -79,12 +87,17 @@ def _rows():
     return rows
 
 
-def evaluate(runner, roads, surface, jumps, rear, bike, off):
+def evaluate(runner, roads, surface, jumps, rear, bike, off, model):
     """Distances and lock shares of the bike controller and ABS off on ``roads``."""
     base = runner.model.simulation.default_scenario
     scenarios = [
         base.with_changes(
-            surface=surface, road_class=road, seed=seed, mu_jumps=jumps, rear_sensor=rear
+            surface=surface,
+            road_class=road,
+            seed=seed,
+            mu_jumps=jumps,
+            rear_sensor=rear,
+            model=model,
         )
         for road, seed in roads
     ]
@@ -116,6 +129,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument('--held-out-seeds', default='100,101,102,103,104')
     parser.add_argument('--lift-off-protection', action='store_true')
+    parser.add_argument('--model', default='single_wheel', choices=('single_wheel', 'two_wheel'))
     parser.add_argument('--rows', default='', help='comma-separated row-name prefixes to run')
     args = parser.parse_args()
     held_out = held_out_roads([int(s) for s in args.held_out_seeds.split(',')])
@@ -125,7 +139,7 @@ def main() -> None:
     off = settings.controller_params('none')
     wanted = [prefix for prefix in args.rows.split(',') if prefix]
     print(
-        f'bike controller, tone wheels, surface auto, lift_off_protection '
+        f'bike controller, tone wheels, surface auto, {args.model}, lift_off_protection '
         f'{args.lift_off_protection}; train: {len(TRAIN_ROADS)} roads, held out: '
         f'{len(held_out)} roads (A, B seeds {args.held_out_seeds})'
     )
@@ -142,7 +156,7 @@ def main() -> None:
             continue
         cells = []
         for roads in (TRAIN_ROADS, held_out):
-            r = evaluate(runner, roads, surface, jumps, rear, bike, off)
+            r = evaluate(runner, roads, surface, jumps, rear, bike, off, args.model)
             flat = r['flat_m'] if roads is TRAIN_ROADS else None
             ok = check(r, flat)
             cells.append(
@@ -151,8 +165,28 @@ def main() -> None:
                 f'{100 * r["locked_share"]:4.1f}% | {"yes" if ok else "NO ":<3}'
             )
         print(f'| {name:<22} | {target:<40} | ' + ' | '.join(cells) + ' |', flush=True)
-    if not math.isfinite(0.0):
-        raise SystemExit(1)
+    if wanted:
+        return
+    print('\nissue 11: two-wheel model, flat road, 25 km/h, 70 bar')
+    print('| surface | controller | distance [m] | pitch over | max rear lift [m] |')
+    print('|---|---|---:|---|---:|')
+    base = runner.model.simulation.default_scenario
+    protected = load_controller_settings(lift_off_protection=True).controller_params('cbm')
+    expert = load_controller_settings(lift_off_protection=False).controller_params('cbm')
+    for surface in ('dry', 'wet'):
+        scenario = base.with_changes(surface=surface, road_class='flat', model='two_wheel')
+        for label, params in (
+            ('ABS off', off),
+            ('bike, protection on', protected),
+            ('bike, protection off', expert),
+        ):
+            result = runner.run([scenario], [params])
+            kpis = result.kpis[0]
+            print(
+                f'| {surface} | {label} | {kpis[0]:.3f} | '
+                f'{"yes" if kpis[K_PITCH_OVER] > 0.5 else "no"} | {kpis[K_MAX_REAR_LIFT_M]:.3f} |',
+                flush=True,
+            )
 
 
 if __name__ == '__main__':

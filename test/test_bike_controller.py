@@ -237,21 +237,31 @@ def test_a_stream_that_stays_implausible_raises_a_fault_that_clears():
     state = initial_gate_state(1)
     for k in range(5):
         gate(state[0], k * PERIOD_S, 60.0, True, True, RADIUS_M, params)
+    # samples that contradict their own tone-wheel fields, one after another
     k = 5
-    while not state[0]['fault']:  # 90 rad/s: a jump of 30 rad/s in 1 ms, then held
-        gate(state[0], k * PERIOD_S, 90.0, True, True, RADIUS_M, params)
+    while not state[0]['fault'] and k < 1000:
+        gate(state[0], k * PERIOD_S, 61.0, True, False, RADIUS_M, params)
         k += 1
     assert (k - 5) * PERIOD_S == pytest.approx(params['fault_after_s'], abs=1.5e-3)
-    # re-anchored at the new level: it clears after recovery_s of plausible samples
-    for _ in range(int(params['recovery_s'] / PERIOD_S) + 2):
-        gate(state[0], k * PERIOD_S, 90.0, True, True, RADIUS_M, params)
+    # consistent again: re-anchored, it clears after recovery_s of plausible samples
+    for _ in range(int(round(params['recovery_s'] / PERIOD_S)) + 2):
+        gate(state[0], k * PERIOD_S, 61.0, True, True, RADIUS_M, params)
         k += 1
     assert not state[0]['fault']
-    # above the maximum speed nothing re-anchors: the fault stays
+    # above the maximum speed (40 m/s) nothing re-anchors: the fault stays
+    start = k
+    while not state[0]['fault'] and k < start + 1000:
+        gate(state[0], k * PERIOD_S, 200.0, True, True, RADIUS_M, params)
+        k += 1
     for _ in range(50):
         gate(state[0], k * PERIOD_S, 200.0, True, True, RADIUS_M, params)
         k += 1
     assert state[0]['fault']
+    # a jump a wheel can make is accepted once the wheel could have got there: no fault
+    state = initial_gate_state(1)
+    for k in range(40):
+        gate(state[0], k * PERIOD_S, 60.0 if k < 5 else 80.0, True, True, RADIUS_M, params)
+    assert not state[0]['fault'] and state[0]['last_speed_radps'] == 80.0
 
 
 @pytest.mark.parametrize('spike', [66.0, 90.0, 1e300])
@@ -378,7 +388,10 @@ def closed_loop(surface, params, glitch=None, road='flat', duration_s=4.0, rear=
     speeds.
     """
     model = PlantModel.load(sensor=load_sensor_params(mode='tone_wheel'))
-    scenario = model.simulation.default_scenario.with_changes(surface=surface, road_class=road)
+    # the single-wheel model (the harness advances the plant with its single-wheel parameters)
+    scenario = model.simulation.default_scenario.with_changes(
+        surface=surface, road_class=road, model='single_wheel'
+    )
     runner = BatchRunner(model)
     road_profile = runner._profile(scenario)[None, :]
     surfaces = segment_table([(scenario.surface, scenario.mu_jumps)], model.tyres)
@@ -389,7 +402,7 @@ def closed_loop(surface, params, glitch=None, road='flat', duration_s=4.0, rear=
         rear_wheel_radius_m=model.bike.vehicle.rear_wheel_radius_m,
     )
     outputs = np.zeros((1, bd.OUTPUT_COUNT))
-    bike = model.bike.as_array()
+    bike = model.bike.as_array(two_wheel=False)
     spacing = model.road_settings.spacing_m
     bd.update_outputs(0, state, outputs, surfaces, road_profile, spacing, bike)
     front_sensor, rear_sensor = initial_sensor_state(1), initial_sensor_state(1)
@@ -510,7 +523,9 @@ def test_a_glitch_in_a_closed_loop_stop_adds_no_release_and_no_lock(surface, pat
 def test_thesis_mode_with_the_ideal_sensor_reproduces_round_1():
     # README "What make demo does", round 1: ABS on to 8 km/h, class A road seed 0, ideal sensor
     runner = BatchRunner(PlantModel.load(sensor=load_sensor_params(mode='ideal')))
-    base = runner.model.simulation.default_scenario.with_changes(rear_sensor=False)
+    base = runner.model.simulation.default_scenario.with_changes(
+        rear_sensor=False, model='single_wheel'
+    )
     round1 = {'wet': 4.150, 'snow': 15.545, 'ice': 57.794}
     scenarios = [base.with_changes(surface=surface) for surface in round1]
     controllers = [

@@ -1,12 +1,12 @@
 """Closed loop on the node graph: plant, sensors, actuator and cbm as separate processes, sim time.
 
-The bike controller as a bike gets it: tone wheels on both wheels, the surface not given
-(``surface: auto``): on wet it keeps the wheel turning and stops shorter than ABS off (on the
-single-wheel model, issue 9's yardstick: in the two-wheel model an ABS-off stop that pitches over
-ends early). Thesis comparison (labelled so): ``mode: thesis`` with the round-1 gain table, the ideal
-sensor it was tuned with and the single-wheel model: on wet ABS on keeps the slip away from -1 and
-stops shorter than ABS off, which locks the wheel; on dry at 70 bar the controller never releases
-(thesis section 3.3.1).
+The bike controller as a bike gets it: tone wheels on both wheels, the surface not given (``surface:
+auto``): on wet it keeps the wheel turning and stops shorter than ABS off (on the single-wheel
+model, issue 9's yardstick: in the two-wheel model an ABS-off stop that pitches over ends early).
+Thesis comparison (labelled so): ``mode: thesis`` with the round-1 gain table, the ideal sensor it
+was tuned with and the single-wheel model: on wet ABS on keeps the slip away from -1 and stops
+shorter than ABS off, which locks the wheel; on dry at 70 bar the controller never releases (thesis
+section 3.3.1).
 """
 
 import numpy as np

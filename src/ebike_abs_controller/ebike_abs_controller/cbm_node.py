@@ -716,9 +716,7 @@ class AbsControllerNode(Node):
         self._report_fault_change()
 
     def _fault(self) -> tuple[int, str]:
-        """The active fault (code, text): the stream's first, the plausibility gate's, else the
-        deadline's.
-        """
+        """The active fault (code, text): the stream's, the plausibility gate's, the deadline's."""
         if not self._monitor.faulted and self._controller.implausible_fault:
             return (
                 int(AbsStatus.FAULT_IMPLAUSIBLE_SAMPLE),
@@ -769,9 +767,8 @@ class AbsControllerNode(Node):
     def phase(self) -> int:
         """AbsStatus phase: FAULT while a fault is active, else the controller's."""
         faulted = self._monitor.faulted or self._deadline.faulted
-        return (
-            PHASE_FAULT if faulted or self._controller.implausible_fault else self._controller.phase
-        )
+        faulted = faulted or self._controller.implausible_fault
+        return PHASE_FAULT if faulted else self._controller.phase
 
     def _status(self) -> AbsStatus:
         controller, monitor = self._controller, self._monitor

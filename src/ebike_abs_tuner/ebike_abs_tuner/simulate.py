@@ -91,13 +91,6 @@ def build_parser() -> argparse.ArgumentParser:
         help='plant model (default two_wheel: rear lift-off and pitch-over; single_wheel: the '
         "thesis's front wheel)",
     )
-    parser.add_argument(
-        '--model',
-        choices=MODELS,
-        default=None,
-        help='plant model (default two_wheel: rear lift-off and pitch-over; single_wheel: the '
-        "thesis's front wheel)",
-    )
     parser.add_argument('--json', action='store_true', help='print the KPIs as one JSON object')
     return parser
 

@@ -28,9 +28,11 @@ and above it the bike pitches over the front wheel. From what the bike measures:
 * the bike deceleration estimate (from the rear wheel) against the limit: at ``hold_fraction``
   of it the pressure is held (APPLY becomes HOLD), at ``release_fraction`` it is released;
 * the rear wheel departing from the bike: a lifted, unbraked rear wheel loses its road contact
-  and only its bearing friction slows it, so its deceleration drops away from the bike's. A rear
-  wheel deceleration more than ``rear_drop_mps2`` below the filtered bike deceleration while that
-  is above ``hold_fraction`` of the limit releases for ``lift_release_s``.
+  and only its bearing friction slows it, so its deceleration drops away from the bike's (and so
+  does the deceleration estimate, which comes from it). A rear-wheel deceleration more than
+  ``rear_drop_mps2`` below the recent peak of the bike deceleration (which decays by
+  ``rear_drop_mps2`` per ``lift_release_s``) while that peak was above ``hold_fraction`` of the
+  limit releases for ``lift_release_s``.
 
 Either action counts as the lift-off protection being active (``AbsStatus``); a release it
 commands has the cause ``LIFT_OFF``. ``enabled`` false (``lift_off_protection: false``) is the
@@ -65,6 +67,8 @@ SUPERVISOR_STATE_DTYPE = np.dtype(
         ('lift_release_until_s', np.float64),
         ('lift_active', np.bool_),  # the lift-off protection limits the pressure now
         ('slip_hold', np.bool_),  # the pressure is held at the tyre's peak slip now
+        ('decel_peak_mps2', np.float64),  # recent peak of the bike deceleration (decaying)
+        ('time_s', np.float64),
     ]
 )
 
@@ -132,6 +136,7 @@ def reset_supervisor(sup):
     sup.lift_release_until_s = -np.inf
     sup.lift_active = False
     sup.slip_hold = False
+    sup.decel_peak_mps2 = 0.0
 
 
 @njit
@@ -166,6 +171,7 @@ def supervise(sup, time_s, command, rear_ok, slip, peak_slip, decel_mps2, rear_a
     """
     if not rear_ok:
         reset_supervisor(sup)
+        sup.time_s = time_s
         return command, CAUSE_NONE
     if params.net_enabled:
         if slip < params.net_slip_factor * peak_slip:
@@ -191,15 +197,23 @@ def supervise(sup, time_s, command, rear_ok, slip, peak_slip, decel_mps2, rear_a
     if params.lift_enabled:
         limit = params.pitch_limit_mps2
         near_limit = decel_mps2 >= params.hold_fraction * limit
-        if near_limit and -rear_accel_mps2 < decel_mps2 - params.rear_drop_mps2:
+        # the recent peak decays by rear_drop_mps2 per lift_release_s: a rear wheel whose
+        # deceleration falls faster than that from near the limit has lost its load
+        elapsed_s = max(time_s - sup.time_s, 0.0)
+        decay = params.rear_drop_mps2 * elapsed_s / max(params.lift_release_s, 1e-3)
+        sup.decel_peak_mps2 = max(decel_mps2, sup.decel_peak_mps2 - decay)
+        lifting = sup.decel_peak_mps2 >= params.hold_fraction * limit
+        if lifting and -rear_accel_mps2 < sup.decel_peak_mps2 - params.rear_drop_mps2:
             sup.lift_release_until_s = time_s + params.lift_release_s
         if decel_mps2 >= params.release_fraction * limit or time_s < sup.lift_release_until_s:
             sup.lift_active = True
             if not sup.net_active:
+                sup.time_s = time_s
                 return COMMAND_RELEASE, CAUSE_LIFT_OFF
         elif near_limit and command == COMMAND_APPLY:
             sup.lift_active = True
             command = COMMAND_HOLD
+    sup.time_s = time_s
     if sup.net_active:
         return COMMAND_RELEASE, CAUSE_SLIP_SAFETY_NET
     return command, CAUSE_NONE

@@ -78,7 +78,7 @@
     # release_fraction; a rear wheel decelerating rear_drop_mps2 less than the bike near the
     # limit (lifting) releases for release_s. false: no limit (expert mode)
     lift_off_protection: true
-    lift_off_hold_fraction: 0.9
+    lift_off_hold_fraction: 0.85       # 0.9 pitches over in the two-wheel model (flat, dry, 70 bar)
     lift_off_release_fraction: 1.0
     lift_off_rear_drop_mps2: 4.0
     lift_off_release_s: 0.03

@@ -361,10 +361,11 @@ def test_safety_net_releases_a_slow_slide_into_lock():
 
 def test_lift_off_protection_holds_and_releases_at_the_pitch_limit():
     limit = 9.8 * 0.625 * 1.2 / 1.0
+    hold_fraction = bike_settings().lift_off_hold_fraction
     decels = np.concatenate([np.linspace(0.0, 1.05 * limit, 300), np.full(50, 1.05 * limit)])
     out = supervisor_run(np.full(350, -0.02), decels, -decels)
     commands = np.array([c for c, _ in out])
-    hold_from = int(np.argmax(decels >= 0.9 * limit))
+    hold_from = int(np.argmax(decels >= hold_fraction * limit))
     release_from = int(np.argmax(decels >= limit))
     assert np.all(commands[:hold_from] == COMMAND_APPLY)
     assert np.all(commands[hold_from:release_from] == COMMAND_HOLD)

@@ -72,26 +72,38 @@ def test_replay_with_the_recorded_settings_reproduces_the_commands(episode, tmp_
     assert 0.0 < summary['first_release_s'] < summary['duration_s']
     assert summary['settings_sources'][1].startswith('recorded (cbm')
     assert summary['defaulted_parameters'] == [] == summary['ignored_recorded_parameters']
+    parameters = summary['parameters']
+    friction = summary['friction_estimate_final']
+    assert parameters['friction_min'] <= friction <= parameters['friction_max']
     assert (tmp_path / 'replay.png').stat().st_size > 0
     assert json.loads((tmp_path / 'replay.json').read_text())['samples'] == summary['samples']
 
 
 def test_replay_with_other_gains_commands_otherwise(episode, tmp_path, capsys):
     code, summary, _ = run_replay(
-        capsys, episode.bag_path, '-p', 'k1_mps2:=200.0', '--output', tmp_path
+        capsys, episode.bag_path, '-p', 'k1_mps2:=5.0', '--output', tmp_path
     )
     assert code == 0
-    assert summary['releases'] == 0, 'P1 at 200 m/s^2 never fires in this ride'
+    assert summary['releases'] > summary['recorded_releases'], 'P1 at 5 m/s^2 fires often'
     assert summary['command_match_fraction'] < 0.99
-    thesis = config_path('ebike_abs_controller', 'cbm_gains_thesis.yaml')
+    # --compare with a cbm parameters file: round 1's controller (mode thesis) on the same ride
+    round1 = tmp_path / 'round1.yaml'
+    round1.write_text('/**:\n  ros__parameters:\n    mode: thesis\n')
     code, summary, _ = run_replay(
-        capsys, episode.bag_path, '--compare', thesis, '--output', tmp_path
+        capsys, episode.bag_path, '--compare', round1, '--output', tmp_path
     )
     assert code == 0
-    assert summary['label'] == 'recorded' and summary['compare']['label'] == thesis.stem
+    assert summary['label'] == 'recorded' and summary['compare']['label'] == 'round1'
+    assert summary['compare']['parameters']['mode'] == 'thesis'
     assert summary['command_match_fraction'] >= 0.999
     assert summary['compare']['command_match_fraction'] < summary['command_match_fraction']
-    assert summary['compare']['parameters']['gain_table_file'] == str(thesis)
+    # --gains with a gain table: its file replaces the recorded table (and gain overrides)
+    thesis = config_path('ebike_abs_controller', 'cbm_gains_thesis.yaml')
+    code, summary, _ = run_replay(capsys, episode.bag_path, '--gains', thesis, '-p', 'mode:=thesis')
+    assert code == 0 and summary['label'] == thesis.stem
+    assert summary['parameters']['thesis_gain_table_file'] == str(thesis), (
+        'the table of mode thesis'
+    )
 
 
 def test_bad_input_is_one_line_and_exit_code_2(episode, tmp_path, capsys):

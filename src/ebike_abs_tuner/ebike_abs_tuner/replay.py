@@ -11,8 +11,9 @@ and replays them open-loop through the ``cbm`` node's controller core
 2. the controller parameters recorded in the bag's metadata (``ebike_abs.controller_parameters``,
    written by every graph episode), so a project bag replays with the settings it ran with;
 3. ``--gains FILE``: a gain table (the schema of ``config/cbm_gains.yaml``, as ``tune`` writes it;
-   its entry for ``surface`` replaces the recorded gains) or a ROS parameters file of the ``cbm``
-   node (``ros__parameters``);
+   it becomes the table of the mode that runs, ``gain_table_file`` or, for ``mode: thesis``,
+   ``thesis_gain_table_file``, and replaces recorded gain overrides) or a ROS parameters file of
+   the ``cbm`` node (``ros__parameters``);
 4. ``-p name:=value``, as for the node (``-p surface:=wet -p k1_mps2:=20.0``).
 
 Prints the samples, the releases and their moments, the phases, the friction estimate and, when
@@ -58,6 +59,8 @@ from ebike_abs_tuner.wheel_streams import RecordedRide, read_ride
 EXIT_ERROR = 2
 REPLAYED_KIND = 'cbm'  # the node that goes on a bike; the reference controllers need true slip
 FAULT_PARAMETERS = ('sensor_timeout_s', 'fault_recovery_samples')
+THESIS_MODE = 'thesis'  # round 1's controller, with a gain table of its own
+THESIS_TABLE_KEY = 'thesis_gain_table_file'
 
 
 @dataclass(frozen=True)
@@ -117,6 +120,16 @@ def parse_assignment(text: str) -> tuple[str, Any]:
         raise ConfigError(f'-p {text!r}: the value is not valid YAML') from None
 
 
+def _table_key(
+    parameters: Mapping[str, Any], assigned: Sequence[tuple[str, Any]], defaults: Mapping[str, Any]
+) -> str:
+    """The gain-table parameter of the mode that will run (``-p mode:=...`` counts)."""
+    mode = dict(assigned).get('mode', parameters.get('mode'))
+    if mode == THESIS_MODE and THESIS_TABLE_KEY in defaults:
+        return THESIS_TABLE_KEY
+    return 'gain_table_file'
+
+
 def resolve_settings(
     custom_data: Mapping[str, str],
     gains_file: Path | None,
@@ -130,6 +143,7 @@ def resolve_settings(
         A file or value is invalid, or a parameter is unknown (the message names it).
     """
     defaults = load_ros_parameters()
+    assigned = [parse_assignment(text) for text in assignments]
     parameters = dict(defaults)
     sources = ['installed cbm.params.yaml']
     ignored: list[str] = []
@@ -157,13 +171,12 @@ def resolve_settings(
             parameters.update(values)
         else:
             load_gain_table(gains_file)  # refuse a bad table here, with its own message
-            parameters['gain_table_file'] = str(gains_file)
+            parameters[_table_key(parameters, assigned, defaults)] = str(gains_file)
             for name in GAIN_NAMES:
                 parameters.pop(name, None)  # the table's entry, not the recorded overrides
         sources.append(f'--gains {gains_file}')
         label = gains_file.stem
-    for text in assignments:
-        name, value = parse_assignment(text)
+    for text, (name, value) in zip(assignments, assigned, strict=True):
         if name not in defaults and name not in GAIN_NAMES and name != 'wheel_radius_m':
             raise ConfigError(f'-p {name}: not a cbm parameter; known: {sorted(defaults)}')
         parameters[name] = value

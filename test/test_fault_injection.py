@@ -22,7 +22,7 @@ from rclpy.parameter import Parameter
 from rclpy.qos import qos_profile_sensor_data
 
 from ebike_abs_controller.cbm_node import CbmNode
-from ebike_abs_controller.fault_monitor import MAX_STAMP_LEAD_S
+from ebike_abs_controller.fault_monitor import FAULT_NAMES, MAX_STAMP_LEAD_S
 from ebike_abs_controller.node_params import seconds_stamp
 from ebike_abs_msgs.msg import AbsStatus, ValveCommand, WheelSpeed
 from ros_helpers import spin_until, wait_for_match
@@ -306,3 +306,40 @@ def test_a_mistyped_parameter_is_warned_with_the_closest_name():
     )
     assert 'controller' not in done.stderr.split('k1_mps2?')[1]
     assert 'configuration valid' in done.stderr
+
+
+# --- plausibility gate (issue 14 item 1, the ctrl helper's core), driven at the node ---------
+
+
+@pytest.mark.parametrize('glitch_radps', [66.0, 90.0, 1e300, 30.0, 120.0])
+def test_a_single_implausible_sample_never_releases_the_brake(stream, glitch_radps):
+    """+10 %, +50 %, 1e300, a missing tooth (half speed) and a doubled edge in a 60 rad/s stream."""
+    stream.steady(100)
+    answers = [stream.send(glitch_radps), *stream.steady(60)]
+    assert ValveCommand.RELEASE not in answers
+    status = stream.status(lambda s: s.implausible_sample_count >= 1)
+    assert status.fault_code == AbsStatus.FAULT_NONE
+    assert math.isfinite(status.wheel_deceleration_mps2)
+    assert abs(status.wheel_deceleration_mps2) < 100.0  # the glitch never reached the estimate
+
+
+def test_a_stream_that_stays_implausible_is_a_fault_with_apply(stream):
+    stream.steady(100)
+    # a burst of noise (+-25 rad/s each sample): rejected until the allowance covers a jump,
+    # never a release
+    noise = [stream.send(STEADY_RADPS + (25.0 if k % 2 else -25.0)) for k in range(40)]
+    assert ValveCommand.RELEASE not in noise
+    # then a stream stuck beyond any wheel speed (500 rad/s: 175 m/s at the rim) for 40 ms
+    answers = [stream.send(500.0) for _ in range(40)]
+    assert ValveCommand.RELEASE not in answers
+    status = stream.status(faulted(AbsStatus.FAULT_IMPLAUSIBLE_SAMPLE))
+    assert status.implausible_sample_count >= 40
+    assert answers[-1] == APPLY
+    stream.steady(60)
+    stream.status(cleared)
+
+
+def test_every_fault_code_of_abs_status_has_a_name():
+    """A fault the node logs by name (an IndexError here crashed it on the first gate fault)."""
+    codes = {getattr(AbsStatus, name) for name in dir(AbsStatus) if name.startswith('FAULT_')}
+    assert codes == set(FAULT_NAMES)

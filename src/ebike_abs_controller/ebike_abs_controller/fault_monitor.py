@@ -46,7 +46,17 @@ FAULT_NONE = 0
 FAULT_SENSOR_TIMEOUT = 1
 FAULT_INVALID_SAMPLE = 2
 FAULT_OUT_OF_ORDER = 3
-FAULT_NAMES = ('NONE', 'SENSOR_TIMEOUT', 'INVALID_SAMPLE', 'OUT_OF_ORDER')
+FAULT_IMPLAUSIBLE_SAMPLE = 5  # raised by the plausibility gate (plausibility_gate.py)
+FAULT_DEADLINE_MISSED = 6  # raised by the deadline watch (deadline_monitor.py)
+#: Name of every AbsStatus fault code (4 is not a fault code), for logs and /diagnostics
+FAULT_NAMES = {
+    FAULT_NONE: 'NONE',
+    FAULT_SENSOR_TIMEOUT: 'SENSOR_TIMEOUT',
+    FAULT_INVALID_SAMPLE: 'INVALID_SAMPLE',
+    FAULT_OUT_OF_ORDER: 'OUT_OF_ORDER',
+    FAULT_IMPLAUSIBLE_SAMPLE: 'IMPLAUSIBLE_SAMPLE',
+    FAULT_DEADLINE_MISSED: 'DEADLINE_MISSED',
+}
 
 _TIME_EPS_S = 1e-9
 #: How much later than the receipt times suggest a stamp may be, s (module docstring): the

@@ -68,8 +68,12 @@ def test_replay_with_the_recorded_settings_reproduces_the_commands(episode, tmp_
     assert summary['commands_compared'] >= 0.99 * summary['samples']
     assert summary['command_match_fraction'] >= 0.999
     assert summary['releases'] == summary['recorded_releases'] == episode.kpis['release_cycles']
-    assert summary['releases'] > 0, 'the wet demo run releases: nothing compared otherwise'
-    assert 0.0 < summary['first_release_s'] < summary['duration_s']
+    phases = summary['phase_samples']
+    assert phases['RELEASE'] + phases['HOLD'] > 0.1 * summary['samples'], (
+        'the wet demo run modulates the pressure: nothing but APPLY to compare otherwise'
+    )
+    if summary['releases']:
+        assert 0.0 < summary['first_release_s'] < summary['duration_s']
     assert summary['settings_sources'][1].startswith('recorded (cbm')
     assert summary['defaulted_parameters'] == [] == summary['ignored_recorded_parameters']
     parameters = summary['parameters']

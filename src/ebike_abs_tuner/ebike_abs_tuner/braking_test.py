@@ -7,8 +7,9 @@ Runs the scenario matrix of ``config/scenarios.yaml`` (``braking_test``: every s
 and off, plus the reference controller, the peak-slip oracle, per surface), each as one episode of
 :func:`ebike_abs_tuner.graph_episode.run_graph_episode`: plant, wheel-speed sensor, valve actuator
 and controller as separate processes over DDS, recorded by the ``recorder`` node. Every run uses
-the scenario defaults of ``config/simulation.yaml`` with its surface; ABS-on runs use the
-surface's entry of the gain table (``config/cbm_gains.yaml``). Progress as it goes
+the scenario defaults of ``config/simulation.yaml`` with its surface (tone-wheel sensors, two-wheel
+model); ABS-on runs are the bike controller with ``surface: auto``: it is not told the surface and
+schedules the entries of ``config/cbm_gains.yaml`` on its friction estimate. Progress as it goes
 (:mod:`ebike_abs_tuner.progress`): a line when a run starts, one ``[done/total]`` line when it
 ends, and every 15 s a line with the running runs' simulated time and speed; each with the time
 elapsed and the expected time left.
@@ -199,18 +200,16 @@ class MatrixRun:
         return {'abs': 'cbm', 'off': 'none', 'oracle': 'oracle'}[self.mode]
 
     def request(self, window_s: float) -> EpisodeRequest:
-        """The graph episode of this run, recorded to ``<directory>/bag``."""
-        gains = {}
-        if self.gains is not None:
-            gains = {
-                'k1_mps2': self.gains.k1_mps2,
-                'k3_mps2': self.gains.k3_mps2,
-                'release_delay_s': self.gains.release_delay_s,
-            }
+        """The graph episode of this run, recorded to ``<directory>/bag``.
+
+        ABS on is the bike controller as a bike runs it: it is not told the surface
+        (``surface: auto``), it schedules the gain table's entries on its friction estimate.
+        """
+        controller_parameters = {'surface': 'auto'} if self.mode == 'abs' else {}
         return EpisodeRequest(
             scenario=self.scenario,
             controller=self.controller,
-            gains=gains,
+            controller_parameters=controller_parameters,
             bag_path=self.directory / 'bag',
             log_dir=self.directory / 'logs',
             window_s=window_s,
@@ -398,13 +397,9 @@ def analyse(
             oracle_adhesion[run.group] = kpis[run.name]['adhesion_utilisation']
     plots: dict[str, str] = {}
     for run in ok_runs:
-        gains = run.gains
+        # no k1/k3 lines: with surface auto the boundaries move with the friction estimate
         plots[run.label] = plot_run(
-            traces[run.name],
-            output / f'{run.label}.png',
-            wheel_radius_m=wheel_radius_m,
-            k1_mps2=gains.k1_mps2 if gains else None,
-            k3_mps2=gains.k3_mps2 if gains else None,
+            traces[run.name], output / f'{run.label}.png', wheel_radius_m=wheel_radius_m
         ).name
     for surface in dict.fromkeys(run.group for run in ok_runs):
         surface_traces = [traces[run.name] for run in ok_runs if run.group == surface]
@@ -622,7 +617,7 @@ def _write_report(
             for surface, g in matrix.gains.items()
         ]
         lines += [
-            '## CBM gains (config/cbm_gains.yaml)',
+            '## CBM gain table (config/cbm_gains.yaml; scheduled on the friction estimate)',
             '',
             markdown_table(
                 ['road', 'k1 [m/s^2]', 'k3 [m/s^2]', 'release delay [s]', 'source'], rows

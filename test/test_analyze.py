@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+import math
 import subprocess
 import sys
 from pathlib import Path
@@ -69,12 +70,14 @@ def write_episode(
     storage='mcap',
     release_open=None,
     onset_s=0.0,
+    pitch_from_s=None,
 ):
     """Bag of a constant-deceleration run from 25 km/h down to 8 km/h, like the recorder writes.
 
     ``commands``: {step: code} published on abs/valve_command; ``repeats``: steps whose state is
     published twice (lock-step retransmission); ``release_open``: steps with the plant's release
-    valve open (hold closed); ``onset_s``: the lever is pulled then (constant speed before).
+    valve open (hold closed); ``onset_s``: the lever is pulled then (constant speed before);
+    ``pitch_from_s``: the rear lifts then and the bike pitches at 1 rad/s, over at the last state.
     """
     plant_topic = f'{namespace}/plant/state'
     duration_s = onset_s + (V0_MPS - STOP_MPS) / decel_mps2 + 2 * PERIOD_S
@@ -88,6 +91,7 @@ def write_episode(
             t_s = k * PERIOD_S
             braked_s = max(t_s - onset_s, 0.0)
             released = release_open is not None and k in release_open
+            pitch_rad = 0.0 if pitch_from_s is None else max(t_s - pitch_from_s, 0.0)
             state = message(
                 typestore,
                 'ebike_abs_msgs/msg/PlantState',
@@ -103,6 +107,10 @@ def write_episode(
                 normal_force_n=FZ_N,
                 hold_valve_open=not released,
                 release_valve_open=released,
+                pitch_angle_rad=pitch_rad,
+                rear_lift_m=1.2 * math.sin(pitch_rad),
+                rear_normal_force_n=0.0 if pitch_rad > 0.0 else 600.0,
+                pitched_over=pitch_from_s is not None and k == steps[-1],
             )
             for _ in range(2 if k in repeats else 1):
                 writer.write(plant_topic, state, int(t_s * 1e9))
@@ -344,3 +352,22 @@ def test_a_stop_speed_above_the_initial_speed_is_refused(tmp_path, typestore, ca
     error = capsys.readouterr().err
     assert '--stop-speed-kmh 40 is not below the initial speed of dry_abs_off (25.0 km/h)' in error
     assert error.count('\n') == 1
+
+
+def test_pitch_kpis_and_panels_of_a_two_wheel_run(tmp_path, typestore):
+    flat = write_episode(tmp_path / 'dry_abs_on' / 'bag', typestore, decel_mps2=6.0)
+    over = write_episode(
+        tmp_path / 'dry_abs_off' / 'bag', typestore, decel_mps2=8.0, pitch_from_s=0.3
+    )
+    output = tmp_path / 'both'
+    assert main([str(flat), str(over), '--output', str(output)]) == 0
+    runs = json.loads((output / 'summary.json').read_text())['runs']
+    down, lifted = runs['dry_abs_on']['kpis'], runs['dry_abs_off']['kpis']
+    assert down['pitch_over'] is False and down['max_rear_lift_m'] == 0.0
+    assert down['rear_lift_time_s'] == 0.0
+    duration_s = (V0_MPS - STOP_MPS) / 8.0 + 2 * PERIOD_S
+    assert lifted['pitch_over'] is True
+    assert lifted['max_pitch_deg'] == pytest.approx(math.degrees(duration_s - 0.3), abs=0.2)
+    assert lifted['rear_lift_time_s'] == pytest.approx(duration_s - 0.3, abs=2 * PERIOD_S)
+    assert lifted['max_rear_lift_m'] == pytest.approx(1.2 * math.sin(duration_s - 0.3), abs=0.01)
+    assert 'pitched over (two-wheel model)' in (output / 'report.md').read_text()

@@ -34,7 +34,7 @@ import numpy as np
 from ebike_abs_controller.bike_parameters import load_bike_params
 from ebike_abs_controller.config import ConfigError
 from ebike_abs_tuner.bag_io import BagError, RunTrace, read_run_trace, run_label
-from ebike_abs_tuner.kpis import DEFAULT_WINDOW_S, KMH_PER_MPS, compute_kpis
+from ebike_abs_tuner.kpis import DEFAULT_WINDOW_S, KMH_PER_MPS, compute_kpis, pitch_kpis
 from ebike_abs_tuner.plots import plot_comparison, plot_overlay, plot_run
 from ebike_abs_tuner.report import (
     kpi_table,
@@ -54,6 +54,7 @@ KPIS_OF_SIGNAL = {
     'fx_n': ('peak_fx_n', 'adhesion_utilisation', 'adhesion_utilisation_ratio_to_oracle'),
 }
 COMMAND_KPIS = ('release_cycles', 'abs_active_s')  # None for a log without valve commands
+PITCH_KPIS = ('pitch_over', 'max_pitch_deg', 'max_rear_lift_m', 'rear_lift_time_s')
 # placeholders for the missing signals: pressure from the first sample, no force, unit load
 PLACEHOLDERS = {'relaxed_slip': 0.0, 'caliper_pressure_bar': 1.0, 'fx_n': 0.0, 'fz_n': 1.0}
 
@@ -145,6 +146,12 @@ def run_kpis(
         kpis.update(dict.fromkeys(KPIS_OF_SIGNAL.get(name, ()), None))
     if trace.valve_command_source == NO_COMMANDS_SOURCE:
         kpis.update(dict.fromkeys(COMMAND_KPIS, None))
+    if trace.pitch_angle_rad is not None:
+        kpis.update(
+            pitch_kpis(trace.t_s, trace.pitch_angle_rad, trace.rear_lift_m, trace.pitched_over)
+        )
+    else:  # no pitch in the bag: not measured, not "no lift-off"
+        kpis.update(dict.fromkeys(PITCH_KPIS, None))
     return kpis
 
 

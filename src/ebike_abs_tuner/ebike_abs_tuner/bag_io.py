@@ -651,6 +651,10 @@ class RunTrace:
     status_t_s, wheel_deceleration_mps2 : np.ndarray or None
         Shape (M,): AbsStatus stamps (same time origin) and the controller's -omega_dot R
         estimate; None when the bag has no AbsStatus.
+    pitch_angle_rad, rear_normal_force_n, rear_lift_m, pitched_over : np.ndarray or None
+        Shape (T,): pitch of bike + rider (nose down > 0), rear tyre load, height of the rear
+        contact above the road and the pitch-over flag; None for a bag whose PlantState has no
+        such fields (recorded before the two-wheel model) or a wheel-speed-only run.
     """
 
     label: str
@@ -670,6 +674,10 @@ class RunTrace:
     valve_command_source: str
     status_t_s: np.ndarray | None = None
     wheel_deceleration_mps2: np.ndarray | None = None
+    pitch_angle_rad: np.ndarray | None = None
+    rear_normal_force_n: np.ndarray | None = None
+    rear_lift_m: np.ndarray | None = None
+    pitched_over: np.ndarray | None = None
 
 
 def run_label(path: str | Path) -> str:
@@ -734,6 +742,9 @@ def read_run_trace(path: str | Path, label: str | None = None) -> RunTrace:
     def column(name: str) -> np.ndarray:
         return plant[name][first].astype(float)
 
+    def optional_column(name: str) -> np.ndarray | None:
+        return column(name) if name in plant.fields else None
+
     return RunTrace(
         label=label or run_label(bag),
         bag_path=bag,
@@ -752,6 +763,10 @@ def read_run_trace(path: str | Path, label: str | None = None) -> RunTrace:
         valve_command_source=source,
         status_t_s=status.header_stamp_s - t0_s if has_status else None,
         wheel_deceleration_mps2=status['wheel_deceleration_mps2'] if has_status else None,
+        pitch_angle_rad=optional_column('pitch_angle_rad'),
+        rear_normal_force_n=optional_column('rear_normal_force_n'),
+        rear_lift_m=optional_column('rear_lift_m'),
+        pitched_over=optional_column('pitched_over'),
     )
 
 

@@ -78,7 +78,7 @@ from ebike_abs_msgs.msg import PlantState, ValveCommand
 from ebike_abs_plant.road_surface import format_mu_jumps
 from ebike_abs_plant.scenario import Scenario
 from ebike_abs_plant.wheel_speed_sensor import MODES as SENSOR_MODES
-from ebike_abs_tuner.kpis import APPLY, DEFAULT_WINDOW_S, compute_kpis
+from ebike_abs_tuner.kpis import APPLY, DEFAULT_WINDOW_S, compute_kpis, pitch_kpis
 
 PLANT_PACKAGE = 'ebike_abs_plant'
 CONTROLLER_PACKAGE = 'ebike_abs_controller'
@@ -1076,7 +1076,11 @@ def run_graph_episode(
         stop_speed_mps=request.scenario.stop_speed_mps,
         window_s=request.window_s,
     )
-    kpis.update(pitch_kpis(trace))
+    kpis.update(
+        pitch_kpis(
+            trace['time_s'], trace['pitch_angle_rad'], trace['rear_lift_m'], trace['pitched_over']
+        )
+    )
     steps = trace['step']
     return EpisodeResult(
         kpis=kpis,
@@ -1087,21 +1091,6 @@ def run_graph_episode(
         total_wall_time_s=time.monotonic() - started_s,
         missing_states=int(steps[-1] - steps[0] + 1 - steps.size),
     )
-
-
-def pitch_kpis(trace: dict[str, np.ndarray]) -> dict[str, float | bool]:
-    """The batch runner's pitch KPIs from a graph trace (two-wheel model; 0 single-wheel).
-
-    ``rear_lift_time_s`` counts the periods that end with the rear wheel in the air.
-    """
-    pitch = trace['pitch_angle_rad']
-    period_s = float(np.median(np.diff(trace['time_s']))) if pitch.size > 1 else 0.0
-    return {
-        'pitch_over': bool(np.any(trace['pitched_over'] > 0.5)),
-        'max_pitch_deg': float(np.degrees(pitch.max(initial=0.0))),
-        'max_rear_lift_m': float(trace['rear_lift_m'].max(initial=0.0)),
-        'rear_lift_time_s': float(np.count_nonzero(pitch[1:] > 0.0) * period_s),
-    }
 
 
 class _EpisodeLoop:

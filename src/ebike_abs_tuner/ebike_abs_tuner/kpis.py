@@ -390,3 +390,30 @@ def _series(name: str, values: np.ndarray, length: int | None = None) -> np.ndar
         k = int(bad[0])
         raise ValueError(f'{name}[{k}]={float(array[k])!r} is not finite')
     return array
+
+
+def pitch_kpis(
+    t_s: np.ndarray, pitch_angle_rad: np.ndarray, rear_lift_m: np.ndarray, pitched_over: np.ndarray
+) -> dict[str, float | bool]:
+    """Pitch KPIs of a run of the two-wheel model (all 0 / False in the single-wheel model).
+
+    Parameters
+    ----------
+    t_s, pitch_angle_rad, rear_lift_m, pitched_over : np.ndarray
+        Shape (T,): the plant's stamps, pitch angle (nose down > 0), height of the rear contact
+        above the road and pitch-over flag (PlantState).
+
+    Returns
+    -------
+    dict
+        ``pitch_over``, ``max_pitch_deg``, ``max_rear_lift_m`` and ``rear_lift_time_s`` (the
+        periods that end with the rear wheel in the air), as the batch runner reports them.
+    """
+    pitch = np.asarray(pitch_angle_rad, dtype=float)
+    period_s = float(np.median(np.diff(t_s))) if pitch.size > 1 else 0.0
+    return {
+        'pitch_over': bool(np.any(np.asarray(pitched_over, dtype=float) > 0.5)),
+        'max_pitch_deg': float(np.degrees(pitch.max(initial=0.0))),
+        'max_rear_lift_m': float(np.asarray(rear_lift_m, dtype=float).max(initial=0.0)),
+        'rear_lift_time_s': float(np.count_nonzero(pitch[1:] > 0.0) * period_s),
+    }

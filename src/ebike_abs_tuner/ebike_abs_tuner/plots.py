@@ -45,7 +45,9 @@ def plot_run(
     k1_mps2: float | None = None,
     k3_mps2: float | None = None,
 ) -> Path:
-    """Write the six-panel figure of one run (thesis figures 3.4-3.11).
+    """Write the six-panel figure of one run (thesis figures 3.4-3.11), eight with the pitch.
+
+    The two-wheel model adds pitch angle and rear normal load (when the bag holds them).
 
     Panels: bike speed and wheel speed x R; slip; caliper and lever pressure; valve command;
     F_x; wheel deceleration -omega_dot R with the CBM boundaries P1 (-omega_dot R > k1: release)
@@ -67,8 +69,9 @@ def plot_run(
     Path
         The file written.
     """
-    figure = Figure(figsize=(12, 9), layout='constrained')
-    axes = figure.subplots(3, 2, sharex=True).ravel()
+    pitch = trace.pitch_angle_rad is not None and trace.rear_normal_force_n is not None
+    figure = Figure(figsize=(12, 12 if pitch else 9), layout='constrained')
+    axes = figure.subplots(4 if pitch else 3, 2, sharex=True).ravel()
     t = trace.t_s
     axes[0].plot(t, trace.speed_mps, label='bike speed $v_x$')
     axes[0].plot(t, trace.wheel_speed_radps * wheel_radius_m, label=r'wheel speed $\omega R$')
@@ -98,6 +101,11 @@ def plot_run(
         axes[5].axhline(-k3_mps2, color='green', linestyle='--', label=f'R3: $-k_3$ = {-k3_mps2:g}')
     axes[5].set_ylabel(r'$-\dot\omega R$ [m/s$^2$]')
     axes[5].legend()
+    if pitch:  # two-wheel model: does the rear stay on the ground?
+        axes[6].plot(t, np.degrees(trace.pitch_angle_rad))
+        axes[6].set_ylabel('pitch (nose down) [deg]')
+        axes[7].plot(t, trace.rear_normal_force_n)
+        axes[7].set_ylabel('rear normal load [N]')
     for axis in axes:
         axis.grid(True, alpha=0.3)
     for axis in axes[-2:]:

@@ -53,6 +53,10 @@ KPI_ROWS: tuple[tuple[str, str, Callable[[object], str]], ...] = (
     ('release_cycles', 'release cycles', lambda v: '-' if v is None else str(v)),
     ('pressure_modulation_hz', 'pressure modulation [Hz]', _number(1)),
     ('locked', 'wheel lock (> 50 ms below -0.9)', _flag),
+    ('pitch_over', 'pitched over (two-wheel model)', _flag),
+    ('max_pitch_deg', 'max pitch [deg]', _number(2)),
+    ('max_rear_lift_m', 'max rear lift [m]', _number(3)),
+    ('rear_lift_time_s', 'time with the rear in the air [s]', _number(3)),
 )
 
 

@@ -66,3 +66,13 @@ def test_without_the_protection_the_expert_setting_goes_over_the_bars(runner):
     stop = scenario(runner, 'dry', 25.0, 70.0)
     expert = load_controller_settings(lift_off_protection=False).controller_params('cbm')
     assert runner.run([stop], [expert]).episode(0)['pitch_over']
+
+
+@pytest.mark.parametrize('surface', ['snow', 'ice'])
+def test_on_snow_and_ice_the_tyre_not_the_pitch_limits(runner, surface):
+    two = scenario(runner, surface, 25.0, 70.0)
+    bike = load_controller_settings().controller_params('cbm')
+    result = runner.run([two, two.with_changes(model='single_wheel')], [bike])
+    assert result.episode(0)['rear_lift_time_s'] == 0.0
+    two_m, single_m = result.braking_distance_m
+    assert two_m == pytest.approx(single_m, rel=0.01)

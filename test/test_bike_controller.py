@@ -503,13 +503,62 @@ def noise_burst(at, length=10):
     return glitch
 
 
+def tooth_fault(at, speed_factor, edges_after):
+    """Issue 14's tooth faults on the sensor driver's fields, for one tooth period from ``at``.
+
+    Missing tooth (``speed_factor`` 0.5, ``edges_after`` 0): the edge count stalls and the
+    speed halves until the next edge would have come. Doubled edge (2.0, +1): a spurious edge,
+    the speed doubles for one tooth period and the count stays one ahead afterwards.
+    """
+    window = {}
+
+    def glitch(k, sample):
+        if k == at:
+            window['end'] = k + max(1, round(sample['last_tooth_period_s'] / PERIOD_S))
+            window['count'] = sample['edge_count']
+        if 'end' not in window:
+            return
+        if k < window['end']:
+            sample['speed_radps'] *= speed_factor
+            sample['last_tooth_period_s'] /= speed_factor
+            sample['edge_count'] = window['count'] + (1.0 if speed_factor > 1.0 else 0.0)
+        else:
+            sample['edge_count'] += edges_after
+
+    return glitch
+
+
 @pytest.mark.parametrize('surface', ['dry', 'wet', 'ice'])
 @pytest.mark.parametrize(
     'pattern',
-    [spike(66.0, 150), spike(90.0, 150), spike(1e300, 150), spike(0.0, 150), noise_burst(150)],
+    [
+        spike(66.0, 150),
+        spike(90.0, 150),
+        spike(1e300, 150),
+        spike(0.0, 150),
+        noise_burst(150),
+    ],
     ids=['spike66', 'spike90', 'spike1e300', 'drop0', 'noise-burst'],
 )
 def test_a_glitch_in_a_closed_loop_stop_adds_no_release_and_no_lock(surface, pattern):
+    assert_glitch_harmless(surface, pattern)
+
+
+@pytest.mark.parametrize(
+    ('surface', 'fault'),
+    [
+        pytest.param(surface, fault, id=f'{name}-{surface}')
+        for name, fault in (('missing-tooth', (0.5, 0)), ('doubled-edge', (2.0, 1)))
+        for surface in ('dry', 'wet', 'ice')
+    ],
+)
+def test_a_tooth_fault_in_a_closed_loop_stop_adds_no_release_and_no_lock(surface, fault):
+    # a fresh fault per run: its closure remembers where its tooth period ends
+    assert_glitch_harmless(surface, tooth_fault(150, *fault))
+
+
+def assert_glitch_harmless(surface, pattern):
+    """The glitched stop releases no more than the clean one and locks no deeper."""
     params = bike_params()
     clean = closed_loop(surface, params, duration_s=0.6)
     glitched = closed_loop(surface, params, glitch=pattern, duration_s=0.6)

@@ -84,6 +84,9 @@ class Peer:
         return found()[-1][1]
 
 
+FAULT_RECOVERY_SAMPLES = 5
+
+
 @pytest.fixture
 def deadline_node(ros_context, ros_executor, make_node):
     nodes = []
@@ -105,6 +108,7 @@ def deadline_node(ros_context, ros_executor, make_node):
 
 def test_late_samples_are_counted_warned_and_persistent_misses_fail_safe(deadline_node):
     peer = deadline_node(
+        fault_recovery_samples=FAULT_RECOVERY_SAMPLES,
         surface='wet',
         deadline_s=0.2,
         deadline_window_samples=10,
@@ -137,7 +141,7 @@ def test_late_samples_are_counted_warned_and_persistent_misses_fail_safe(deadlin
     assert faulted.phase == AbsStatus.PHASE_FAULT and faulted.deadline_miss_count == 4
     assert 'later than deadline_s 0.2' in faulted.fault_text
     # while faulted: APPLY whatever the wheel does (a hard deceleration would release)
-    decelerating = [19.7 - 0.8 * k for k in range(12)]
+    decelerating = [19.7 - 0.4 * k for k in range(24)]
     commands = []
     for omega in decelerating:
         commands.append(peer.send(step, time.time(), omega).command)
@@ -147,8 +151,14 @@ def test_late_samples_are_counted_warned_and_persistent_misses_fail_safe(deadlin
     assert commands[0] == ValveCommand.APPLY
     # on-time samples push the misses out of the window: the fault clears at the WARN threshold
     assert not peer.node.deadline_monitor.faulted
-    assert len(commands) == 8  # misses 1 and 2 leave the 10-sample window with on-time 7 and 8
+    # misses 1 and 2 leave the 10-sample window with on-time samples 7 and 8, once they count:
+    # the first on-time samples lead the newest accepted (late) stamp by 2 s and are refused as
+    # out of order until the sender's new time base is adopted (fault_recovery_samples)
+    assert 8 <= len(commands) <= 8 + 2 * FAULT_RECOVERY_SAMPLES
     assert all(command == ValveCommand.APPLY for command in commands[:-1])
+    for _ in range(2 * FAULT_RECOVERY_SAMPLES):  # and the stamp fault clears too
+        peer.send(step, time.time())
+        step += 1
     cleared = peer.diagnostic(
         lambda s, v: v.get('fault') == 'NONE' and v.get('deadline_misses') == '4'
     )

@@ -226,4 +226,12 @@ def test_ga_yaml_holds_table_3_2_and_search_bounds():
         'release_delay_s': [0.001, 0.2],
         'k3_mps2': [1.0, 100.0],
     }
-    assert config['fitness'] == {'kind': 'stop_distance', 'window_s': 0.85, 'lock_penalty_m': 50.0}
+    fitness = config['fitness']
+    assert (fitness['kind'], fitness['window_s'], fitness['lock_penalty_m']) == (
+        'stop_distance',
+        0.85,
+        50.0,
+    )
+    # issue 10: robust by default, CVaR of the worst 20 % of the training scenarios
+    assert (fitness['robust'], fitness['cvar_fraction']) == ('cvar', 0.2)
+    assert config['search']['genes'] == ['k1_mps2', 'release_delay_s', 'k3_mps2']

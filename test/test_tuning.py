@@ -34,11 +34,13 @@ def short_config(seed: int = 0, robust: str = 'none'):
 
 
 def test_short_ga_on_wet_beats_thesis_gains_without_locking(runner):
-    base = load_controller_settings(surface='wet').controller_params('cbm')
-    scenario = runner.model.simulation.default_scenario
+    # the thesis's setting (table 3.1 CBM, ideal sensor, single wheel): with the bike
+    # controller's pitch limit binding on wet every candidate stops alike
+    base = load_controller_settings(surface='wet', mode='thesis').controller_params('cbm')
+    scenario = runner.model.simulation.default_scenario.with_changes(model='single_wheel')
     result = tune_surface('wet', short_config(), runner, base, scenario)
     thesis = load_controller_settings(
-        surface='wet', k1_mps2=16.38, k3_mps2=16.38, release_delay_s=0.001
+        surface='wet', mode='thesis', k1_mps2=16.38, k3_mps2=16.38, release_delay_s=0.001
     ).controller_params('cbm')
     config = short_config()
     fitness = CandidateFitness(

@@ -15,7 +15,7 @@ import pytest
 from ebike_abs_controller.config import ConfigError
 from ebike_abs_plant.scenario import load_simulation_settings
 from ebike_abs_tuner import graph_episode as ge
-from ebike_abs_tuner.bag_io import read_run_trace
+from ebike_abs_tuner.bag_io import PLANT_STATE_TYPE, read_bag, read_run_trace
 from ebike_abs_tuner.kpis import APPLY
 
 SHORT_S = 0.3  # simulated seconds of the short episodes (the wet stop takes ~0.95 s)
@@ -208,4 +208,6 @@ def test_cancel_stops_the_processes(tmp_path):
             request, on_feedback=lambda t, v: running.append(t), should_stop=lambda: bool(running)
         )
     assert not episode_pids(namespace), 'episode processes left running'
-    assert read_run_trace(tmp_path / 'bag').step.size >= 1  # the recorder closed its bag
+    # the recorder closed a readable bag (cancelled early, it may hold a single state)
+    states = [s for s in read_bag(tmp_path / 'bag').values() if s.msgtype == PLANT_STATE_TYPE]
+    assert len(states) == 1 and len(states[0]) >= 1

@@ -680,6 +680,18 @@ class RunTrace:
     pitched_over: np.ndarray | None = None
 
 
+def held_commands(command_steps: np.ndarray, codes: np.ndarray, steps: np.ndarray) -> np.ndarray:
+    """The valve command in force at each of ``steps``: zero-order hold, APPLY before the first.
+
+    ``command_steps`` and ``codes`` (shape (M,), any order) are the recorded ValveCommands' steps
+    and commands; each holds from the step it answers until the next one. Returns shape (T,).
+    """
+    order = np.argsort(command_steps, kind='stable')
+    ordered_steps, ordered_codes = command_steps[order], codes[order]
+    index = np.searchsorted(ordered_steps, steps, side='right') - 1
+    return np.where(index >= 0, ordered_codes[np.maximum(index, 0)], APPLY)
+
+
 def run_label(path: str | Path) -> str:
     """Default name of a run: ``runs/wet_abs_on/bag`` -> ``wet_abs_on``, ``x/run3`` -> ``run3``."""
     bag = Path(path).resolve()
@@ -725,10 +737,7 @@ def read_run_trace(path: str | Path, label: str | None = None) -> RunTrace:
 
     commands = _single_topic(bag, series, VALVE_COMMAND_TYPE, required=False)
     if commands is not None and len(commands):
-        order = np.argsort(commands['step'], kind='stable')
-        command_steps, codes = commands['step'][order], commands['command'][order]
-        index = np.searchsorted(command_steps, steps, side='right') - 1
-        valve_command = np.where(index >= 0, codes[np.maximum(index, 0)], APPLY)
+        valve_command = held_commands(commands['step'], commands['command'], steps)
         source = commands.topic
     else:
         hold_open = plant['hold_valve_open'][first]

@@ -31,6 +31,7 @@ from ebike_abs_tuner.bag_io import (
     VALVE_COMMAND_TYPE,
     BagError,
     RunTrace,
+    held_commands,
     make_typestore,
     read_custom_data,
 )
@@ -321,10 +322,7 @@ def wheel_speed_trace(ride: RecordedRide, *, wheel_radius_m: float, label: str) 
     )
     steps = front.step[keep]
     if ride.commands is not None:
-        order = np.argsort(ride.commands.step, kind='stable')
-        command_steps, codes = ride.commands.step[order], ride.commands.command[order]
-        index = np.searchsorted(command_steps, steps, side='right') - 1
-        valve_command = np.where(index >= 0, codes[np.maximum(index, 0)], COMMAND_APPLY)
+        valve_command = held_commands(ride.commands.step, ride.commands.command, steps)
         source = ride.commands.topic
     else:
         valve_command = np.full(stamp_s.size, COMMAND_APPLY)

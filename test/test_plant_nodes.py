@@ -752,3 +752,37 @@ def test_events_executor_keeps_sim_time_timers_regular():
         # callbacks (intervals of 0 after one of 3 periods), which keeps the count right
         periods = (fired[-1] - fired[2]) / 0.02
         assert abs(periods - (len(fired) - 3)) <= 1.0, np.diff(fired[2:])
+
+
+class _FailingExecutor(SingleThreadedExecutor):
+    """A real executor whose next turn fails as the EventsExecutor's did on a SIGINT under load."""
+
+    def __init__(self, context, *, shut_down_first: bool) -> None:
+        super().__init__(context=context)
+        self.shut_down_first = shut_down_first
+
+    def spin_once(self, timeout_sec: float | None = None) -> None:
+        if self.shut_down_first:
+            self.context.try_shutdown()
+        raise RuntimeError("Unable to convert call argument '0' to Python object")
+
+
+def test_spin_ends_quietly_on_an_executor_error_during_shutdown():
+    with private_context() as context:
+        node = Node('failing_during_shutdown', context=context)
+        try:
+            spin(node, _FailingExecutor(context, shut_down_first=True))  # returns, no raise
+        finally:
+            node.destroy_node()
+        assert not context.ok()
+
+
+def test_spin_raises_an_executor_error_while_running():
+    with private_context() as context:
+        node = Node('failing_while_running', context=context)
+        try:
+            with pytest.raises(RuntimeError, match='call argument'):
+                spin(node, _FailingExecutor(context, shut_down_first=False))
+            assert context.ok()
+        finally:
+            node.destroy_node()

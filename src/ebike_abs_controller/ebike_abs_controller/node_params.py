@@ -19,6 +19,7 @@ import os
 import re
 import signal
 import sys
+import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -67,6 +68,8 @@ EXECUTORS = ('events', 'single_threaded')
 # EventsExecutor.spin_once() without a timeout blocks in C++ holding the GIL (rclpy 7.1.6, which is
 # what rclpy.spin() calls), so the nodes spin with this finite timeout instead.
 SPIN_TIMEOUT_S = 0.1
+# how long spin() waits for a shutdown to show after an executor error (see _shutting_down)
+SHUTDOWN_GRACE_S = 0.5
 INT64_MAX = 2**63 - 1
 SEED_MAX = 2**31 - 1
 NS_PER_S = 1_000_000_000
@@ -256,9 +259,30 @@ def spin(node: Node, executor: Executor) -> None:
     executor.add_node(node)
     try:
         while executor.context.ok():
-            executor.spin_once(timeout_sec=SPIN_TIMEOUT_S)
+            try:
+                executor.spin_once(timeout_sec=SPIN_TIMEOUT_S)
+            except RuntimeError:
+                if _shutting_down(executor.context):
+                    return  # the executor tripped over the shutdown of a signal: a normal stop
+                raise
     finally:
         executor.remove_node(node)
+
+
+def _shutting_down(context: Context) -> bool:
+    """Whether ``context`` is shut down, or is within ``SHUTDOWN_GRACE_S`` of it.
+
+    rclpy's signal handler shuts the contexts down from its own thread; a callback the
+    EventsExecutor was dispatching meanwhile can fail with a RuntimeError (seen under load on
+    SIGINT: "Unable to convert call argument '0' to Python object") before ``context.ok()`` turns
+    False. Such an error is part of the stop; any other is re-raised.
+    """
+    limit_s = time.monotonic() + SHUTDOWN_GRACE_S
+    while context.ok():
+        if time.monotonic() > limit_s:
+            return False
+        time.sleep(0.01)
+    return True
 
 
 def report_startup_error(

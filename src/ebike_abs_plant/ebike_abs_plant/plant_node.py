@@ -561,6 +561,10 @@ class PlantNode(Node):
         self._poll_subscribers()
 
     def _poll_subscribers(self) -> None:
+        if self._phase is not Phase.WAITING:
+            # a firing the EventsExecutor had queued before the timer was dropped (seen under
+            # load: it started the episode a second time 50 ms after the first)
+            return
         wanted = self._settings.wait_for_subscribers
         have = self._state_pub.get_subscription_count()
         # in lock-step nothing advances without a ValveState publisher: wait for one as well

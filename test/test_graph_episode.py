@@ -203,7 +203,9 @@ def test_cancel_stops_the_processes(tmp_path):
         log_dir=tmp_path / 'logs',
         namespace=namespace,
     )
-    with pytest.raises(ge.EpisodeCancelledError, match='while running the episode'):
+    # the first state can reach the observer before the plant's answer to ~/start does: the
+    # cancel then comes while starting the episode (seen on a loaded CI machine)
+    with pytest.raises(ge.EpisodeCancelledError, match='while (starting|running) the episode'):
         ge.run_graph_episode(
             request, on_feedback=lambda t, v: running.append(t), should_stop=lambda: bool(running)
         )

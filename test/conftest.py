@@ -67,3 +67,18 @@ def make_node(ros_context, ros_executor):
         for node in reversed(nodes):
             ros_executor.remove_node(node)
             node.destroy_node()
+
+
+@pytest.fixture
+def quick_ga_config(repo_root, tmp_path) -> Path:
+    """config/ga.yaml with small scenario splits (6 train, 4 + flat and 1 seed per acceptance
+    class test scenarios per surface): for tests of the tuning procedure, not of its results."""
+    import yaml
+
+    data = yaml.safe_load((repo_root / 'config' / 'ga.yaml').read_text())
+    data['scenarios']['train']['per_surface'] = 6
+    data['scenarios']['test']['per_surface'] = 4
+    data['scenarios']['test']['acceptance_seeds'] = 1
+    path = tmp_path / 'ga.quick.yaml'
+    path.write_text(yaml.safe_dump(data))
+    return path

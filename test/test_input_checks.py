@@ -59,7 +59,9 @@ def test_tune_population_is_bounded(tmp_path, population, capsys):
     assert not (tmp_path / 'out').exists()
 
 
-def test_tune_interrupted_writes_the_surfaces_done_so_far(tmp_path, monkeypatch, capsys):
+def test_tune_interrupted_writes_the_surfaces_done_so_far(
+    tmp_path, monkeypatch, capsys, quick_ga_config
+):
     calls = []
     real = tune.tune_surface
 
@@ -72,6 +74,7 @@ def test_tune_interrupted_writes_the_surfaces_done_so_far(tmp_path, monkeypatch,
     monkeypatch.setattr(tune, 'tune_surface', interrupt_second)
     output = tmp_path / 'out'
     arguments = ['--surfaces', 'wet,ice', '--population', '6', '--generations', '2']
+    arguments += ['--config', str(quick_ga_config)]
     assert tune.main([*arguments, '--output', str(output), '--no-graph']) == 130
     assert 'interrupted while tuning ice; wrote the surfaces done so far (wet)' in (
         capsys.readouterr().err

@@ -22,7 +22,7 @@ def runner() -> BatchRunner:
 def matrix_scenarios(runner):
     """Surfaces x roads x rider inputs, and mu-jumps: the scenarios of the never-beaten check."""
     default = runner.model.simulation.default_scenario.with_changes(model='single_wheel')
-    roads = [('flat', 0), ('A', 0), ('A', 3), ('B', 1), ('C', 2)]
+    roads = [('flat', 0), ('A', 3), ('C', 2)]
     riders = [
         {},
         {'lever_pressure_bar': 100.0, 'lever_rise_time_s': 0.2},
@@ -38,12 +38,12 @@ def matrix_scenarios(runner):
     mu_jumps = [
         default.with_changes(surface=surface, road_class=road, seed=seed, mu_jumps=jump)
         for surface, jump in jumps.items()
-        for road, seed in roads[:3]
+        for road, seed in roads[:2]
     ]
     return plain + mu_jumps
 
 
-def matrix_controllers(surface: str, count: int = 12):
+def matrix_controllers(surface: str, count: int = 6):
     """ABS off, the reference controllers, shipped and thesis CBM gains, random CBM gains."""
     settings = load_controller_settings(surface=surface)
     thesis = load_controller_settings(

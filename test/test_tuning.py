@@ -165,14 +165,22 @@ def test_simulate_bad_values_give_one_clear_line(argv, fragment, capsys):
 
 def test_short_robust_ga_improves_its_test_fitness_over_the_thesis_gains(runner, tmp_path):
     config = short_config(robust='cvar')
-    config = dataclasses.replace(config, ga=dataclasses.replace(config.ga, generations=5))
+    assert config.train.per_surface >= 20  # issue 10: the shipped split scores >= 20 per surface
+    # a smaller split and GA than shipped keep this test short; the procedure is the same
+    config = dataclasses.replace(
+        config,
+        ga=dataclasses.replace(config.ga, population_size=12, generations=5),
+        train=dataclasses.replace(config.train, per_surface=8),
+        test=dataclasses.replace(config.test, per_surface=6, acceptance_seeds=2),
+    )
     thesis = load_controller_settings(
         surface='wet', k1_mps2=16.38, k3_mps2=16.38, release_delay_s=0.001
     ).controller_params('cbm')
     scenario = runner.model.simulation.default_scenario
     progress = []
     result = tune_surface('wet', config, runner, thesis, scenario, progress.append)
-    assert result.train_kpis['scenarios'] >= 20 and result.test_kpis['scenarios'] >= 40
+    # the test split: its own draws plus the flat road and 2 seeds of classes A and B
+    assert result.train_kpis['scenarios'] == 8 and result.test_kpis['scenarios'] == 6 + 1 + 4
     # scored on the training scenarios only; the held-out test set is better too
     assert result.test_kpis['fitness'] < result.baseline_test_kpis['fitness']
     assert result.test_kpis['epsilon_mean'] >= 1.0  # the supply bound is a bound
@@ -181,9 +189,10 @@ def test_short_robust_ga_improves_its_test_fitness_over_the_thesis_gains(runner,
     assert progress[-1].train_fitness == result.fitness
 
 
-def test_tune_cli_summary_holds_train_and_test_kpis_per_surface(tmp_path, capsys):
+def test_tune_cli_summary_holds_train_and_test_kpis_per_surface(tmp_path, capsys, quick_ga_config):
     out = tmp_path / 'robust'
     argv = ['--surfaces', 'wet', '--population', '6', '--generations', '2', '--output', str(out)]
+    argv += ['--config', str(quick_ga_config)]
     assert tune.main([*argv, '--no-graph', '--robust', 'mean']) == 0
     printed = capsys.readouterr().out
     assert 'test' in printed and 'left' in printed

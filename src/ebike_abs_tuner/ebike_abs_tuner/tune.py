@@ -103,6 +103,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument('--untie-k3', action='store_true', help='tune k3 apart from k1')
     parser.add_argument(
+        '--config',
+        type=Path,
+        default=None,
+        help='a GA settings file like config/ga.yaml (default: the installed one), e.g. with '
+        'fewer scenarios per split for a quick look',
+    )
+    parser.add_argument(
         '--robust',
         choices=ROBUST_MODES,
         default=None,
@@ -127,8 +134,8 @@ def parse_surfaces(text: str) -> list[str]:
 
 
 def configure(args: argparse.Namespace) -> TuningConfig:
-    """``config/ga.yaml`` with the command line's overrides."""
-    config = load_tuning_config()
+    """``config/ga.yaml`` (or ``--config``) with the command line's overrides."""
+    config = load_tuning_config(args.config)
     ga = dataclasses.replace(
         config.ga, seed=args.seed, population_size=args.population, generations=args.generations
     )

@@ -48,10 +48,10 @@ setup(
     extras_require={'test': ['pytest']},
     entry_points={
         'console_scripts': [
-            'plant = ebike_abs_plant.plant_node:main',
-            'wheel_speed_sensor = ebike_abs_plant.wheel_speed_sensor_node:main',
-            'valve_actuator = ebike_abs_plant.valve_actuator_node:main',
-            'simulated_bike = ebike_abs_plant.simulated_bike:main',
+            'plant = ebike_abs_plant.entry_points:plant',
+            'wheel_speed_sensor = ebike_abs_plant.entry_points:wheel_speed_sensor',
+            'valve_actuator = ebike_abs_plant.entry_points:valve_actuator',
+            'simulated_bike = ebike_abs_plant.entry_points:simulated_bike',
         ],
     },
 )

@@ -14,8 +14,25 @@ import sys
 EXIT_INTERRUPTED = 130  # as ebike_abs_controller.node_params.EXIT_INTERRUPTED
 
 
+def skip_numba_blas_probe() -> None:
+    """Let numba find no BLAS, which saves a node about 0.7 s of CPU at start-up.
+
+    On its first compile or cache load numba imports ``scipy.linalg.cython_blas`` to see whether
+    ``np.dot`` and ``np.linalg`` can be compiled. No core of this project calls them, so a node
+    process marks that module absent before anything imports numba (a graph episode starts four
+    or five nodes at once, on 2 cores). Not done where scipy is loaded already; in such a process
+    ``scipy.linalg`` would not import.
+    """
+    if 'scipy' not in sys.modules:
+        sys.modules.setdefault('scipy.linalg.cython_blas', None)
+
+
 def run_main(module_name: str, program: str) -> int:
-    """Import ``module_name`` and return its ``main()``; a Ctrl-C while importing gives 130."""
+    """Import ``module_name`` and return its ``main()``; a Ctrl-C while importing gives 130.
+
+    For node processes only (console scripts): see :func:`skip_numba_blas_probe`.
+    """
+    skip_numba_blas_probe()
     try:
         module = importlib.import_module(module_name)
     except KeyboardInterrupt:

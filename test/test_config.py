@@ -72,7 +72,7 @@ def test_a_merge_key_may_be_overridden():
 @pytest.mark.parametrize(
     ('content', 'message'),
     [
-        (b'a: [1, 2\n', 'is not valid YAML: expected'),
+        (b'a: [1, 2\n', r"is not valid YAML: .*expected ','"),
         (b'\xff\xfe\x00binary', r'is not a text \(UTF-8\) file'),
         (b'- 1\n- 2\n', 'must hold a mapping, not list'),
     ],

@@ -82,3 +82,18 @@ def quick_ga_config(repo_root, tmp_path) -> Path:
     path = tmp_path / 'ga.quick.yaml'
     path.write_text(yaml.safe_dump(data))
     return path
+
+
+def pytest_collection_finish(session: pytest.Session) -> None:
+    """Start the background work of the collected test modules (``start_background_build``).
+
+    test_bike_workspace.py builds a workspace with colcon (minutes, in its own processes): it
+    starts now and overlaps the tests before it instead of adding to them.
+    """
+    started = set()
+    for item in session.items:
+        module = getattr(item, 'module', None)
+        start = getattr(module, 'start_background_build', None)
+        if start is not None and module.__name__ not in started:
+            started.add(module.__name__)
+            start()

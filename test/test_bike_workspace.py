@@ -7,7 +7,7 @@ answer a WheelSpeed sample with a ValveCommand and exit cleanly on SIGINT. This 
 section "Deploying on a bike" tells a user to do.
 
 One build of the message package (the slow part, about 1-4 min on 2 shared cores) serves every
-test of this module.
+test of this module; it starts in the background as soon as pytest has collected the tests.
 """
 
 from __future__ import annotations
@@ -74,20 +74,80 @@ def run_sourced(script: str, setup: Path, cwd: Path, timeout_s: float):
     )
 
 
+class BackgroundBuild:
+    """The bike workspace's colcon build, running in a process of its own.
+
+    Started when pytest has collected this module's tests (``conftest.py`` calls
+    :func:`start_background_build`), so the build (minutes on 2 cores, mostly cmake and gcc)
+    overlaps the single-threaded tests before it; the fixture waits for it. In a directory of
+    its own, not pytest's tmp_path: pytest removes old base directories of other sessions of
+    the same user when it starts.
+    """
+
+    def __init__(self) -> None:
+        assert (VENV / 'local_setup.bash').is_file(), f'{VENV} is not the bootstrapped venv'
+        self._directory = tempfile.TemporaryDirectory(prefix='ebike_abs_bike_ws_')
+        self.workspace = Path(self._directory.name)
+        copy_bike_sources(self.workspace)
+        self.log_path = self.workspace / 'colcon_build.log'
+        with self.log_path.open('w') as log:
+            self.process = subprocess.Popen(
+                [
+                    'bash',
+                    '-c',
+                    f'set +u; source {VENV / "local_setup.bash"} && set -u && '
+                    'colcon build --event-handlers console_direct- '
+                    '--cmake-args -DBUILD_TESTING=OFF',
+                ],
+                cwd=self.workspace,
+                env=bike_shell_environment(),
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                text=True,
+                start_new_session=True,
+            )
+
+    def wait(self) -> Path:
+        """The built workspace, once the build has succeeded."""
+        try:
+            code = self.process.wait(timeout=BUILD_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            self.stop()
+            raise
+        assert code == 0, f'colcon build failed:\n{self.log_path.read_text()[-4000:]}'
+        return self.workspace
+
+    def stop(self) -> None:
+        """Kill a build still running (an interrupted session) and remove the workspace."""
+        if self.process.poll() is None:
+            os.killpg(self.process.pid, signal.SIGKILL)
+            self.process.wait()
+        self._directory.cleanup()
+
+
+_build: BackgroundBuild | None = None
+
+
+def start_background_build() -> BackgroundBuild:
+    """Start the bike workspace's build once per session (see :class:`BackgroundBuild`)."""
+    global _build
+    if _build is None:
+        _build = BackgroundBuild()
+    return _build
+
+
 @pytest.fixture(scope='module')
 def bike_workspace() -> Iterator[Path]:
-    """A freshly built workspace of config/ and the two bike packages (copies, not links).
-
-    In a directory of its own, not pytest's tmp_path: pytest removes old base directories of
-    other sessions of the same user when it starts, and the build takes minutes.
-    """
-    assert (VENV / 'local_setup.bash').is_file(), f'{VENV} is not the bootstrapped venv'
-    with tempfile.TemporaryDirectory(prefix='ebike_abs_bike_ws_') as directory:
-        yield build_bike_workspace(Path(directory))
+    """A freshly built workspace of config/ and the two bike packages (copies, not links)."""
+    build = start_background_build()
+    try:
+        yield build.wait()
+    finally:
+        build.stop()
 
 
-def build_bike_workspace(workspace: Path) -> Path:
-    """Copy config/ and the bike packages into ``workspace`` and colcon-build them there."""
+def copy_bike_sources(workspace: Path) -> None:
+    """Copy config/ and the bike packages into ``workspace``."""
     shutil.copytree(REPO_ROOT / 'config', workspace / 'config')
     for package in BIKE_PACKAGES:
         # symlinks=True keeps the package's relative config -> ../../config link
@@ -97,14 +157,6 @@ def build_bike_workspace(workspace: Path) -> Path:
             symlinks=True,
             ignore=shutil.ignore_patterns('__pycache__'),
         )
-    done = run_sourced(
-        'colcon build --event-handlers console_direct- --cmake-args -DBUILD_TESTING=OFF',
-        VENV / 'local_setup.bash',
-        workspace,
-        BUILD_TIMEOUT_S,
-    )
-    assert done.returncode == 0, f'colcon build failed:\n{done.stdout[-4000:]}\n{done.stderr}'
-    return workspace
 
 
 def test_bike_workspace_holds_only_the_bike_packages(bike_workspace):

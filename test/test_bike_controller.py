@@ -304,29 +304,33 @@ def test_friction_at_inverts_the_load_transfer_of_table_2_3():
         assert friction_at(a, record) == pytest.approx(mu)
 
 
-def test_friction_estimate_drops_at_a_run_away_and_probes_upward():
+def test_friction_estimate_drops_at_a_run_away_and_probes_upward_while_holding():
     record = bike_params().as_array()['friction'][()]
     state = np.zeros(1, dtype=Controller(bike_params()).state.dtype['friction'])
     fr = state[0]
     wet_decel = 0.82 * 9.8 * 0.375 / (1.0 - 0.82 / 1.2)
     ice_decel = 0.1 * 9.8 * 0.375 / (1.0 - 0.1 / 1.2)
     t = 0.0
-    for _ in range(300):
-        update_friction(fr, t, wet_decel, False, False, record)
+    for k in range(300):  # the pressure rises (APPLY): the estimate follows, never runs ahead
+        update_friction(fr, t, wet_decel * k / 299, False, False, False, record)
         t += PERIOD_S
-    assert fr['mu_hat'] >= 0.8
+    assert fr['mu_hat'] == pytest.approx(0.82, rel=0.01)
     # an ice patch: the (lagging) deceleration is still wet's when the wheel runs away ...
-    update_friction(fr, t, wet_decel, True, False, record)
+    update_friction(fr, t, wet_decel, True, False, False, record)
     for _ in range(40):  # ... and the ice's within the evaluation delay
         t += PERIOD_S
-        update_friction(fr, t, ice_decel, False, False, record)
+        update_friction(fr, t, ice_decel, False, False, False, record)
     assert fr['mu_hat'] == pytest.approx(1.05 * 0.1, rel=0.01)
-    for _ in range(1000):  # no run-away for 1 s: probes upward
+    for _ in range(1000):  # applying for 1 s without a run-away: no probing
         t += PERIOD_S
-        update_friction(fr, t, ice_decel, False, False, record)
-    assert fr['mu_hat'] > 0.5
-    update_friction(fr, t, ice_decel, False, True, record)  # held at the peak slip: ice
+        update_friction(fr, t, ice_decel, False, False, False, record)
     assert fr['mu_hat'] == pytest.approx(1.05 * 0.1, rel=0.01)
+    for _ in range(1000):  # holding the pressure for 1 s without a run-away: probes upward
+        t += PERIOD_S
+        update_friction(fr, t, ice_decel, False, False, True, record)
+    assert fr['mu_hat'] > 0.5
+    update_friction(fr, t, ice_decel, False, True, True, record)  # held at the peak slip: ice
+    assert fr['mu_hat'] == pytest.approx(0.1, rel=0.01)
 
 
 def supervisor_run(slips, decels, rear_accels, **overrides):

@@ -735,6 +735,7 @@ def _bike_step(row, time_s, front, rear, params):
         row.reference.decel_mps2,
         runaway,
         row.supervisor.slip_hold and final == COMMAND_HOLD,
+        final == COMMAND_HOLD or not rear_ok,
         params.friction,
     )
     if reference_mps < params.cbm[BP_MIN_ACTIVE_SPEED_MPS]:

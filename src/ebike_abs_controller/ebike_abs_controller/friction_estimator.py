@@ -19,10 +19,19 @@ The estimate ``mu_hat``, re-estimated at every sample:
   instant. A high -> low jump is therefore caught at the first release on the new surface (that
   release's deceleration is the new surface's, not the old one's still in the filters);
 * while the slip controller holds the pressure at the tyre's peak slip (``at_peak``), the tyre
-  delivers its peak: ``mu_hat = runaway_margin mu(a)``;
-* after ``probe_delay_s`` without either it rises at ``probe_rate_per_s``: the schedule probes
-  upward, so that after a low -> high jump it does not keep ice pressure on a wet road while the
-  bike decelerates only as hard as the low estimate lets it;
+  delivers its peak: ``mu_hat = mu(a)``, without the run-away margin (the slip hold acts at 0.7
+  of the peak slip, where the Magic Formula of every surface of table 2.2 gives more than 99 %
+  of its peak force; the margin there put the wet estimate 5 % above the wet tyre's peak, a
+  quarter of the way to the dry entry's gains);
+* after ``probe_delay_s`` without either, and only while ``may_probe``, it rises at
+  ``probe_rate_per_s``: the schedule probes upward, so that after a low -> high jump it does not
+  keep ice pressure on a wet road while the bike decelerates only as hard as the low estimate
+  lets it. With the rear reference the controller probes only while it holds the pressure
+  (HOLD, the pressure kept below the rider's): while the pressure rises (APPLY) the delivered
+  friction rises with it and ``mu_hat >= mu(a)`` follows without probing, and probing then only
+  ran ahead of the tyre (before the first run-away of a wet stop it carried the estimate to the
+  dry entry, whose gains let the wheel lock). Front-only (no slip to hold on, no release gate)
+  it probes whenever there was no run-away: that is what brings a dry stop to the dry entry;
 * it stays within ``[mu_min, mu_max]``.
 
 State: one record of :data:`FRICTION_STATE_DTYPE` per episode; parameters: a record of
@@ -106,7 +115,7 @@ def friction_at(decel_mps2, params):
 
 
 @njit
-def update_friction(fr, time_s, decel_mps2, runaway, at_peak, params):
+def update_friction(fr, time_s, decel_mps2, runaway, at_peak, may_probe, params):
     """Update the estimate at one sample; returns ``mu_hat``.
 
     Parameters
@@ -121,6 +130,8 @@ def update_friction(fr, time_s, decel_mps2, runaway, at_peak, params):
         A release started at this sample (the front wheel runs away).
     at_peak : bool
         The pressure is held at the tyre's peak slip (the tyre delivers its peak friction).
+    may_probe : bool
+        The estimate may probe upward at this sample (module docstring).
     params : record of FRICTION_PARAMS_DTYPE
     """
     if not fr.started:
@@ -144,9 +155,9 @@ def update_friction(fr, time_s, decel_mps2, runaway, at_peak, params):
             mu = params.runaway_margin * mu_now
             fr.last_runaway_s = time_s
     elif at_peak:
-        mu = params.runaway_margin * mu_now
+        mu = mu_now
         fr.last_runaway_s = time_s
-    elif time_s - fr.last_runaway_s >= params.probe_delay_s:
+    elif may_probe and time_s - fr.last_runaway_s >= params.probe_delay_s:
         mu += params.probe_rate_per_s * elapsed_s
     mu = max(mu, mu_now)
     fr.mu_hat = min(max(mu, params.mu_min), params.mu_max)

@@ -103,6 +103,21 @@ def test_cut_short_is_extrapolated_and_flagged(runner):
     assert cut['braking_distance_m'] == pytest.approx(full['braking_distance_m'], rel=0.5)
 
 
+def test_each_episode_is_cut_at_its_own_distance_cap(runner):
+    base = runner.model.simulation.default_scenario
+    wet, ice = base.with_changes(surface='wet'), base.with_changes(surface='ice')
+    none = load_controller_settings(surface='ice').controller_params('none')
+    full = runner.run([wet, ice], [none])
+    # one cap per episode: the wet stop's own (half its ABS-off distance) cuts it, the ice
+    # stop's (twice its own) leaves it alone; one cap for both would cut both or neither
+    wet_m, ice_m = full.braking_distance_m
+    capped = runner.run([wet, ice], [none], distance_cap_m=[0.5 * wet_m, 2.0 * ice_m])
+    assert capped.episode(0)['cut_short'] and not capped.episode(1)['cut_short']
+    assert capped.episode(1)['braking_distance_m'] == full.episode(1)['braking_distance_m']
+    with pytest.raises(ValueError, match='one per episode'):
+        runner.run([wet, ice], [none], distance_cap_m=[1.0, 2.0, 3.0])
+
+
 def test_bad_input_is_refused(runner):
     wet = runner.model.simulation.default_scenario.with_changes(surface='wet')
     none = load_controller_settings(surface='wet').controller_params('none')

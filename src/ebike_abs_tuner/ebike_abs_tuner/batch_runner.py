@@ -319,7 +319,7 @@ class BatchRunner:
         *,
         window_s: float = 0.0,
         lock_abort_s: float = math.inf,
-        distance_cap_m: float = math.inf,
+        distance_cap_m: float | Sequence[float] | np.ndarray = math.inf,
         record: bool = False,
         substeps_scale: int = 1,
     ) -> BatchResult:
@@ -331,12 +331,21 @@ class BatchRunner:
         controllers : N controller settings (or 1, shared by every scenario)
         window_s : > 0: end each episode after this long (thesis table 3.3 uses 0.85 s)
         lock_abort_s : cut an episode short once its wheel has been locked this long
-        distance_cap_m : cut an episode short once it has travelled this far
+        distance_cap_m : cut an episode short once it has travelled this far: one distance for
+            all, or one per (scenario, controller) pair (N,), e.g. a multiple of each scenario's
+            own bound, so that a long scenario in the batch does not keep the short ones running
         record : keep per-period traces (memory: N x steps x TRACE_COUNT floats)
         substeps_scale : multiply every surface's integration substeps (convergence checks)
         """
         scenarios, controllers = _pair(scenarios, controllers)
         count = len(scenarios)
+        caps_m = np.asarray(distance_cap_m, dtype=np.float64)
+        if caps_m.ndim > 1 or caps_m.size not in (1, count):
+            raise ValueError(
+                f'distance_cap_m must be one number or {count} (one per episode), '
+                f'got shape {caps_m.shape}'
+            )
+        caps_m = np.broadcast_to(caps_m.reshape(-1), (count,)).copy()
         model = self.model
         period = model.simulation.control_period_s
         if window_s < 0.0 or not math.isfinite(window_s):
@@ -392,7 +401,7 @@ class BatchRunner:
             substeps,
             period,
             lock_abort_s,
-            distance_cap_m,
+            caps_m,
             kpis,
             traces,
             record,
@@ -469,7 +478,7 @@ def _run_batch(
             substeps,
             period,
             lock_abort_s,
-            distance_cap_m,
+            distance_cap_m[i],
             kpis,
             traces,
             record,

@@ -24,6 +24,28 @@ search:
     release_delay_s: [0.001, 0.2]
     k3_mps2: [1.0, 100.0]
 
+# tune --surfaces auto: the settings every surface shares (one value for the whole gain schedule),
+# the controller running as a bike runs it (surface auto), scored on the training scenarios of
+# all these surfaces at once. Genes are controller settings as above; params: their paths.
+shared:
+  surfaces: [dry, wet, snow, ice]
+  genes: [slip_safety_net_hold_factor, slip_safety_net_factor, slip_safety_net_time_s,
+          slip_safety_net_recover_factor, slip_release_gate_factor, friction_runaway_margin]
+  params:
+    slip_safety_net_hold_factor: bike.supervisor.net_hold_factor
+    slip_safety_net_factor: bike.supervisor.net_slip_factor
+    slip_safety_net_time_s: bike.supervisor.net_time_s
+    slip_safety_net_recover_factor: bike.supervisor.net_recover_factor
+    slip_release_gate_factor: bike.supervisor.release_gate_factor
+    friction_runaway_margin: bike.friction.runaway_margin
+  bounds:
+    slip_safety_net_hold_factor: [0.3, 1.0]
+    slip_safety_net_factor: [1.0, 3.0]
+    slip_safety_net_time_s: [0.0, 0.03]
+    slip_safety_net_recover_factor: [0.2, 1.2]
+    slip_release_gate_factor: [0.0, 0.9]
+    friction_runaway_margin: [0.9, 1.15]
+
 # Fitness of one candidate (smaller is better).
 fitness:
   kind: stop_distance               # stop_distance: braking distance to the stop speed (thesis);
@@ -38,7 +60,9 @@ fitness:
   # cvar: the mean of the worst cvar_fraction of the scenarios (see tuning.py for why).
   robust: cvar
   cvar_fraction: 0.2
-  deep_slip_penalty: 2.0            # per unit fraction of the stop (10 % at deep slip: +0.2)
+  # per unit fraction of the stop (10 % at deep slip: +0.8). Round 2 measured 2.0 too weak:
+  # locking candidates won (a locked wet or snow stop is barely longer than a modulated one)
+  deep_slip_penalty: 8.0
   abs_off_penalty: 5.0              # per unit longer than ABS off (5 % longer: +0.25)
   pitch_over_penalty: 10.0          # a rider thrown over the bar (two-wheel model)
   cut_locked_after_s: 0.2           # hopeless candidates: cut once locked this long ...

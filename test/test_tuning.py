@@ -9,7 +9,7 @@ import pytest
 from ebike_abs_controller.config import ConfigError
 from ebike_abs_controller.controller import load_controller_settings
 from ebike_abs_controller.gain_table import load_gain_table
-from ebike_abs_tuner import simulate, tune
+from ebike_abs_tuner import simulate, tune, tuning
 from ebike_abs_tuner.batch_runner import BatchRunner, PlantModel
 from ebike_abs_tuner.tuning import (
     CandidateFitness,
@@ -224,3 +224,26 @@ def test_genes_are_controller_settings_written_into_the_controller_parameters():
     assert tuned.estimator.window_samples == 13  # whole-number setting, rounded
     with pytest.raises(ConfigError, match='controller settings'):
         dataclasses.replace(config.search, genes=('k1_mps2', 'no_such_setting'))
+
+
+def test_shared_genes_are_the_bike_pipelines_settings_for_every_surface():
+    config = load_tuning_config()
+    space = config.shared
+    assert set(config.shared_surfaces) >= {'wet', 'snow', 'ice'}
+    base = load_controller_settings().controller_params('cbm')  # surface auto
+    genes = (space.lower + space.upper) / 2.0
+    tuned = space.controller(base, genes)
+    values = dict(zip(space.gene_names, genes, strict=True))
+    assert tuned.bike.supervisor.net_hold_factor == values['slip_safety_net_hold_factor']
+    assert tuned.bike.supervisor.release_gate_factor == values['slip_release_gate_factor']
+    assert tuned.bike.friction.runaway_margin == values['friction_runaway_margin']
+    assert tuned.bike.schedule_auto  # the gain table stays scheduled on the friction estimate
+    assert tuning.gain_table([], seed=0) == {}
+    with pytest.raises(ConfigError, match='shared'):
+        tune_surface(
+            tuning.AUTO,
+            dataclasses.replace(config, shared=None),
+            BatchRunner(),
+            base,
+            BatchRunner().model.simulation.default_scenario,
+        )

@@ -9,6 +9,11 @@ node's ``gain_table_file`` parameter and by ``simulate``), ``ga_history.json`` (
 best/mean fitness, best gains, population and fitness), ``summary.json`` and, unless
 ``--no-graph``, the re-check of each surface's best candidate on the node graph with its rosbag2
 (``<surface>-best/``).
+
+``--surfaces auto`` tunes the settings every surface shares (section ``shared`` of
+``config/ga.yaml``: the bike pipeline's thresholds, the controller running with ``surface:
+auto``) on the training scenarios of all the section's surfaces at once, and writes them as
+``shared_settings.yaml`` (``ros__parameters`` for the ``cbm`` node's ``--params-file``).
 """
 
 from __future__ import annotations
@@ -22,6 +27,8 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+import yaml
+
 from ebike_abs_controller.config import ConfigError
 from ebike_abs_controller.controller import load_controller_settings
 from ebike_abs_controller.gain_table import save_gain_table
@@ -31,6 +38,7 @@ from ebike_abs_tuner.batch_runner import BatchRunner
 from ebike_abs_tuner.graph_episode import EpisodeRequest, GraphEpisodeError, run_graph_episode
 from ebike_abs_tuner.supply_bound import supply_bound
 from ebike_abs_tuner.tuning import (
+    AUTO,
     ROBUST_MODES,
     GenerationProgress,
     SurfaceTuning,
@@ -41,6 +49,7 @@ from ebike_abs_tuner.tuning import (
 )
 
 GAIN_TABLE_FILE = 'cbm_gains.yaml'
+SHARED_SETTINGS_FILE = 'shared_settings.yaml'
 HISTORY_FILE = 'ga_history.json'
 SUMMARY_FILE = 'summary.json'
 MAX_POPULATION = 10_000  # 200 times the thesis's 50: ~10 s per generation on 2 cores
@@ -74,7 +83,9 @@ def build_parser() -> argparse.ArgumentParser:
         prog='tune', description='Tune the CBM gains per surface with a genetic algorithm.'
     )
     parser.add_argument(
-        '--surfaces', default='wet,snow,ice', help='comma-separated, of ' + ','.join(SURFACES)
+        '--surfaces',
+        default='wet,snow,ice',
+        help='comma-separated, of ' + ','.join((*SURFACES, AUTO)) + ' (auto: the shared settings)',
     )
     parser.add_argument('--seed', type=int, default=0, help='GA seed (same seed, same result)')
     parser.add_argument(
@@ -117,6 +128,19 @@ def build_parser() -> argparse.ArgumentParser:
         'of config/ga.yaml (default: its fitness.robust)',
     )
     parser.add_argument(
+        '--model',
+        choices=('two_wheel', 'single_wheel'),
+        default=None,
+        help="plant model of every scenario (default: config/simulation.yaml's, two_wheel); "
+        "issue 9's acceptance targets are stated for single_wheel",
+    )
+    parser.add_argument(
+        '--no-lift-off-protection',
+        action='store_true',
+        help='tune the controller with lift_off_protection false (the expert setting issue 9 '
+        'states its targets for)',
+    )
+    parser.add_argument(
         '--no-graph',
         action='store_true',
         help='skip the re-check of the best candidates on the node graph',
@@ -127,9 +151,10 @@ def build_parser() -> argparse.ArgumentParser:
 def parse_surfaces(text: str) -> list[str]:
     """Surfaces of a comma-separated list, each checked."""
     surfaces = [name.strip() for name in text.split(',') if name.strip()]
-    unknown = [name for name in surfaces if name not in SURFACES]
+    known = (*SURFACES, AUTO)
+    unknown = [name for name in surfaces if name not in known]
     if not surfaces or unknown:
-        raise ConfigError(f'--surfaces {text!r}: unknown {unknown or "(empty)"}; known {SURFACES}')
+        raise ConfigError(f'--surfaces {text!r}: unknown {unknown or "(empty)"}; known {known}')
     return surfaces
 
 
@@ -201,6 +226,9 @@ def run(args: argparse.Namespace) -> dict[str, object]:
     config = configure(args)
     runner = BatchRunner()
     scenario = runner.model.simulation.default_scenario
+    if args.model is not None:
+        scenario = scenario.with_changes(model=args.model)
+    overrides = {'lift_off_protection': False} if args.no_lift_off_protection else {}
     output: Path = args.output
     if output.exists():
         raise ConfigError(f'{output} exists already: choose another --output')
@@ -210,7 +238,12 @@ def run(args: argparse.Namespace) -> dict[str, object]:
     interrupted = None
     try:
         for surface in surfaces:
-            base = load_controller_settings(surface=surface).controller_params('cbm')
+            if surface == AUTO:  # the controller as a bike runs it, the gain table scheduled
+                base = load_controller_settings(**overrides).controller_params('cbm')
+            else:
+                base = load_controller_settings(surface=surface, **overrides).controller_params(
+                    'cbm'
+                )
             results.append(
                 tune_surface(
                     surface, config, runner, base, scenario, progress_printer(surface, started)
@@ -224,15 +257,20 @@ def run(args: argparse.Namespace) -> dict[str, object]:
             ) from None
         surfaces = [r.surface for r in results]
     table = gain_table(results, seed=config.ga.seed)
-    save_gain_table(
-        output / GAIN_TABLE_FILE,
-        table,
-        header=(
-            f'CBM gains tuned by `tune --surfaces {",".join(surfaces)} --seed {config.ga.seed} '
-            f'--population {config.ga.population_size} --generations {config.ga.generations}` '
-            f'(fitness: {config.fitness.kind}, robust: {config.fitness.robust})'
-        ),
+    options = (f' --model {args.model}' if args.model else '') + (
+        ' --no-lift-off-protection' if args.no_lift_off_protection else ''
     )
+    produced_by = (
+        f'`tune --surfaces {",".join(surfaces)} --seed {config.ga.seed} '
+        f'--population {config.ga.population_size} --generations {config.ga.generations}'
+        f'{options}` '
+        f'(fitness: {config.fitness.kind}, robust: {config.fitness.robust})'
+    )
+    if table:
+        save_gain_table(output / GAIN_TABLE_FILE, table, header=f'CBM gains tuned by {produced_by}')
+    for r in results:
+        if r.surface == AUTO:
+            write_shared_settings(output / SHARED_SETTINGS_FILE, r, produced_by, config)
     history = [history_record(r, config.search.gene_names) for r in results]
     (output / HISTORY_FILE).write_text(json.dumps(history, indent=1))
     summary: dict[str, object] = {
@@ -246,6 +284,7 @@ def run(args: argparse.Namespace) -> dict[str, object]:
                 'supply_bound_m': supply_bound(
                     runner, [base_scenario(scenario, r.surface)]
                 ).episode(0)['braking_distance_m'],
+                'scenario_surface': base_scenario(scenario, r.surface).surface,
                 'elapsed_s': r.elapsed_s,
                 'train': r.train_kpis,
                 'test': r.test_kpis,
@@ -262,6 +301,8 @@ def run(args: argparse.Namespace) -> dict[str, object]:
         )
     if not args.no_graph:
         for r in results:
+            if r.surface == AUTO:
+                continue  # the graph re-check takes gain-table gains
             summary['surfaces'][r.surface]['graph'] = recheck_on_graph(
                 scenario.with_changes(surface=r.surface), r.gains, output / f'{r.surface}-best'
             )
@@ -271,8 +312,25 @@ def run(args: argparse.Namespace) -> dict[str, object]:
 
 
 def base_scenario(scenario: Scenario, surface: str) -> Scenario:
-    """The default scenario on ``surface``."""
-    return scenario.with_changes(surface=surface)
+    """The default scenario on ``surface`` (auto: the default scenario as it is)."""
+    return scenario if surface == AUTO else scenario.with_changes(surface=surface)
+
+
+def write_shared_settings(
+    path: Path, result: SurfaceTuning, produced_by: str, config: TuningConfig
+) -> None:
+    """The tuned shared settings as ``ros__parameters`` of the ``cbm`` node, with their origin."""
+    values = {
+        name: round(float(value), 4)
+        for name, value in result.gains.items()
+        if name in config.shared.gene_names
+    }
+    header = (
+        f'# shared settings of the bike controller (surface auto) tuned by {produced_by}\n'
+        f'# on the training scenarios of {", ".join(config.shared_surfaces)}; fitness '
+        f'{result.fitness:.4f}\n'
+    )
+    path.write_text(header + yaml.safe_dump({'/**': {'ros__parameters': values}}, sort_keys=False))
 
 
 def recheck_on_graph(scenario: Scenario, gains: dict[str, float], bag_path: Path) -> dict:
@@ -290,6 +348,13 @@ def format_summary(summary: dict[str, object]) -> str:
     ]
     for surface, entry in summary['surfaces'].items():
         gains, batch = entry['gains'], entry['batch']
+        if surface == AUTO:
+            settings = ', '.join(f'{name} {value:.4g}' for name, value in gains.items())
+            lines.append(
+                f'{surface:<8}{settings} (default scenario on {entry["scenario_surface"]}: '
+                f'{batch["braking_distance_m"]:.3f} m)'
+            )
+            continue
         graph = entry.get('graph', {}).get('braking_distance_m')
         graph_text = '-' if graph is None else f'{graph:.3f}'
         lines.append(
@@ -344,7 +409,12 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         signal.signal(signal.SIGTERM, previous)
     print(format_summary(summary))
-    print(f'[tune] wrote {args.output / GAIN_TABLE_FILE}, {HISTORY_FILE}, {SUMMARY_FILE}')
+    written = [
+        p.name
+        for p in (args.output / GAIN_TABLE_FILE, args.output / SHARED_SETTINGS_FILE)
+        if p.exists()
+    ]
+    print(f'[tune] wrote {", ".join(written)}, {HISTORY_FILE}, {SUMMARY_FILE} in {args.output}')
     return 0
 
 

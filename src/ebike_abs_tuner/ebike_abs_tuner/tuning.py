@@ -75,6 +75,8 @@ FITNESS_KINDS = ('stop_distance', 'window_distance')
 ROBUST_MODES = ('none', 'mean', 'worst', 'cvar')
 DEEP_SLIP = {'dry': -0.5, 'wet': -0.5, 'snow': -0.9, 'ice': -0.9}  # issue 10's thresholds
 GAIN_NAMES = ('k1_mps2', 'release_delay_s', 'k3_mps2')
+# tune_surface's name for the adaptive controller's shared settings (surface auto)
+AUTO = 'auto'
 
 
 @dataclass(frozen=True)
@@ -182,6 +184,10 @@ class TuningConfig:
     fitness: FitnessSettings
     train: SplitSettings
     test: SplitSettings
+    # surface auto: the settings every surface shares (section shared of config/ga.yaml), scored
+    # on the training scenarios of all of shared_surfaces together
+    shared: SearchSpace | None = None
+    shared_surfaces: tuple[str, ...] = ()
 
 
 def load_tuning_config(path: str | Path | None = None) -> TuningConfig:
@@ -198,6 +204,18 @@ def load_tuning_config(path: str | Path | None = None) -> TuningConfig:
             genes=tuple(search.get('genes', GAIN_NAMES)),
             params=dict(search.get('params') or {}),
         )
+        shared, shared_surfaces = None, ()
+        if data.get('shared'):
+            section = data['shared']
+            shared = SearchSpace(
+                tie_k1_k3=False,
+                bounds={
+                    name: tuple(float(v) for v in pair) for name, pair in section['bounds'].items()
+                },
+                genes=tuple(section['genes']),
+                params=dict(section.get('params') or {}),
+            )
+            shared_surfaces = tuple(section['surfaces'])
         fitness = FitnessSettings(**data['fitness'])
         train = SplitSettings.from_mapping(data['scenarios']['train'], f'{path}:scenarios.train')
         test = SplitSettings.from_mapping(data['scenarios']['test'], f'{path}:scenarios.test')
@@ -208,7 +226,15 @@ def load_tuning_config(path: str | Path | None = None) -> TuningConfig:
         raise
     except (TypeError, ValueError) as error:
         raise ConfigError(f'{path}: {error}') from None
-    return TuningConfig(ga=ga, search=space, fitness=fitness, train=train, test=test)
+    return TuningConfig(
+        ga=ga,
+        search=space,
+        fitness=fitness,
+        train=train,
+        test=test,
+        shared=shared,
+        shared_surfaces=shared_surfaces,
+    )
 
 
 def with_gains(
@@ -280,12 +306,16 @@ class ScenarioScorer:
     def run(self, controllers: Sequence[ControllerParams]) -> BatchResult:
         """All (scenario, controller) episodes, scenario-major: row s * N + n."""
         count = len(controllers)
+        # each episode's own cap: a multiple of its scenario's ABS-off stop or bound (one cap per
+        # batch, the largest, kept the hopeless short stops running as long as an ice stop)
         cap = self.settings.distance_cap_factor * np.maximum(self.abs_off_m, self.bound_m)
         return self.runner.run(
             [s for s in self.scenarios for _ in range(count)],
             [c for _ in self.scenarios for c in controllers],
             lock_abort_s=self.settings.cut_locked_after_s or math.inf,
-            distance_cap_m=float(cap.max()) if self.settings.distance_cap_factor > 0 else math.inf,
+            distance_cap_m=np.repeat(cap, count)
+            if self.settings.distance_cap_factor > 0
+            else math.inf,
         )
 
     def scores(self, result: BatchResult) -> np.ndarray:
@@ -327,7 +357,19 @@ class ScenarioScorer:
         return np.where(locked, kpis[:, :, K_LOCKED_TIME_S], kpis[:, :, K_NEAR_LOCK_TIME_S])
 
     def aggregate(self, scores: np.ndarray) -> np.ndarray:
-        """Scores (S, N) over the scenarios by the robust mode: (N,)."""
+        """Scores (S, N) over the scenarios by the robust mode: (N,).
+
+        A set of several surfaces (surface auto) is aggregated per surface (the surface a
+        scenario starts on) and the surfaces' results averaged: every surface counts alike,
+        instead of the worst 20 % of all scenarios being one surface's that no shared setting
+        moves.
+        """
+        surfaces = np.array([s.surface for s in self.scenarios])
+        return np.mean(
+            [self._aggregate(scores[surfaces == name]) for name in np.unique(surfaces)], axis=0
+        )
+
+    def _aggregate(self, scores: np.ndarray) -> np.ndarray:
         mode = self.settings.robust
         if mode == 'worst':
             return scores.max(axis=0)
@@ -502,24 +544,43 @@ def tune_surface(
 
     Robust: the fitness is scored on the surface's training scenarios; after every generation
     the best candidate so far is also scored on the test scenarios (reported, never selected on).
+    ``surface`` :data:`AUTO`: the genes are ``config.shared`` (settings every surface shares,
+    ``base_controller`` with ``surface: auto``), scored on the training scenarios of all of
+    ``config.shared_surfaces`` at once (robust modes only); ``scenario`` keeps its surface.
     """
     started = time.perf_counter()
-    scenario = scenario.with_changes(surface=surface)
     robust = config.fitness.robust != 'none'
-    sets = scenario_sets(config.train, config.test, [surface], scenario) if robust else None
+    space = config.search
+    surfaces = [surface]
+    if surface == AUTO:
+        if config.shared is None or not config.shared_surfaces or not robust:
+            raise ConfigError(
+                'surface auto needs the section shared (genes, bounds, surfaces) of '
+                'config/ga.yaml and a robust fitness'
+            )
+        space, surfaces = config.shared, list(config.shared_surfaces)
+    else:
+        scenario = scenario.with_changes(surface=surface)
+    sets = scenario_sets(config.train, config.test, surfaces, scenario) if robust else None
     fitness = CandidateFitness(
         runner,
         scenario,
         base_controller,
-        config.search,
+        space,
         config.fitness,
-        train=sets.train[surface] if sets else (),
+        train=[s for name in surfaces for s in sets.train[name]] if sets else (),
     )
     abs_off = dataclasses.replace(base_controller, kind='none')
-    tester = ScenarioScorer(runner, sets.test[surface], abs_off, config.fitness) if sets else None
+    tester = (
+        ScenarioScorer(
+            runner, [s for name in surfaces for s in sets.test[name]], abs_off, config.fitness
+        )
+        if sets
+        else None
+    )
 
     def controller(genes: np.ndarray) -> ControllerParams:
-        return config.search.controller(base_controller, genes)
+        return space.controller(base_controller, genes)
 
     def report(generation: GenerationResult) -> None:
         test_kpis = tester.kpis(controller(generation.best_genes_so_far)) if tester else {}
@@ -539,10 +600,10 @@ def tune_surface(
                 )
             )
 
-    algorithm = GeneticAlgorithm(config.search.lower, config.search.upper, config.ga)
+    algorithm = GeneticAlgorithm(space.lower, space.upper, config.ga)
     result = algorithm.run(fitness, report)
-    gains = config.search.gains(result.best_genes)
-    best_controller = config.search.controller(base_controller, result.best_genes)
+    gains = space.gains(result.best_genes)
+    best_controller = space.controller(base_controller, result.best_genes)
     best = runner.run([scenario], [best_controller], window_s=fitness.window_s).episode(0)
     train_kpis = fitness.scorer.kpis(best_controller) if fitness.scorer else {}
     test_kpis = tester.kpis(best_controller) if tester else {}
@@ -562,7 +623,7 @@ def tune_surface(
 
 
 def gain_table(results: Sequence[SurfaceTuning], seed: int | None) -> dict[str, SurfaceGains]:
-    """The per-surface gain table (like thesis table 3.4) of tuning results."""
+    """The per-surface gain table (like thesis table 3.4) of tuning results (auto left out)."""
     return {
         r.surface: SurfaceGains(
             k1_mps2=round(r.gains['k1_mps2'], 3),
@@ -573,4 +634,5 @@ def gain_table(results: Sequence[SurfaceTuning], seed: int | None) -> dict[str, 
             fitness=round(r.fitness, 4),
         )
         for r in results
+        if r.surface != AUTO
     }

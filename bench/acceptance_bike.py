@@ -4,8 +4,9 @@ Tone-wheel sensors on both wheels, the surface not given (``surface: auto``), 25
 70 bar step. Training roads: the flat road and ISO 8608 class A seeds 0-2 (what the defaults were
 hand-tuned on, ``tools/grid_bike_gains.py``); held-out roads: classes A and B, seeds 100-104
 (``--held-out-seeds`` to change). Each row prints the bike controller against ABS off on the same
-roads: mean and worst distance, the worst ratio to ABS off, and the largest share of the stop
-time spent at slip < -0.5 and < -0.9, with the issue's target and whether it is met.
+roads: mean and worst distance, the worst ratio to ABS off, the mean supply bound (issue 10: the
+shortest stop the hydraulics allow), and the largest share of the stop time spent at slip < -0.5
+and < -0.9, with the issue's target and whether it is met.
 
 Issue 9's targets are for the single-wheel model (no pitch; ``--model two_wheel`` to change), so
 this table runs with ``lift_off_protection: false`` (issue 11: its pitch-safe bound replaces the
@@ -21,6 +22,7 @@ from __future__ import annotations
 import argparse
 
 import numpy as np
+import yaml
 
 from ebike_abs_controller.controller import load_controller_settings
 from ebike_abs_tuner.batch_runner import (
@@ -31,6 +33,7 @@ from ebike_abs_tuner.batch_runner import (
     LOCK_SLIP,
     BatchRunner,
 )
+from ebike_abs_tuner.supply_bound import supply_bound
 
 TRAIN_ROADS = (('flat', 0), ('A', 0), ('A', 1), ('A', 2))
 
@@ -103,6 +106,7 @@ def evaluate(runner, roads, surface, jumps, rear, bike, off, model):
     ]
     on = runner.run(scenarios, [bike], record=True)
     ref = runner.run(scenarios, [off])
+    bound = supply_bound(runner, scenarios)
     period = runner.model.simulation.control_period_s
     locked = np.array(
         [
@@ -117,6 +121,7 @@ def evaluate(runner, roads, surface, jumps, rear, bike, off, model):
         'mean_m': float(on.braking_distance_m.mean()),
         'worst_m': float(on.braking_distance_m.max()),
         'off_mean_m': float(ref.braking_distance_m.mean()),
+        'bound_mean_m': float(bound.braking_distance_m.mean()),
         'worst_ratio': float(ratio.max()),
         'near_share': float((on.kpis[:, K_NEAR_LOCK_TIME_S] / stop_time).max()),
         'locked_share': float((locked / stop_time).max()),
@@ -131,10 +136,24 @@ def main() -> None:
     parser.add_argument('--lift-off-protection', action='store_true')
     parser.add_argument('--model', default='single_wheel', choices=('single_wheel', 'two_wheel'))
     parser.add_argument('--rows', default='', help='comma-separated row-name prefixes to run')
+    parser.add_argument(
+        '--set',
+        action='append',
+        default=[],
+        metavar='NAME=VALUE',
+        help='override a controller setting of config/cbm.params.yaml (repeatable)',
+    )
+    parser.add_argument('--gain-table', default='', help='gain table file (default: installed)')
     args = parser.parse_args()
+    overrides = {}
+    for item in args.set:
+        name, _, value = item.partition('=')
+        overrides[name] = yaml.safe_load(value)
+    if args.gain_table:
+        overrides['gain_table_file'] = args.gain_table
     held_out = held_out_roads([int(s) for s in args.held_out_seeds.split(',')])
     runner = BatchRunner()
-    settings = load_controller_settings(lift_off_protection=args.lift_off_protection)
+    settings = load_controller_settings(lift_off_protection=args.lift_off_protection, **overrides)
     bike = settings.controller_params('cbm')
     off = settings.controller_params('none')
     wanted = [prefix for prefix in args.rows.split(',') if prefix]
@@ -144,10 +163,10 @@ def main() -> None:
         f'{len(held_out)} roads (A, B seeds {args.held_out_seeds})'
     )
     header = (
-        f'| {"scenario":<22} | {"target":<40} | {"train mean/worst [m]":>20} | '
-        f'{"off":>7} | {"x off":>5} | {"<-0.5":>5} | {"<-0.9":>5} | ok | '
-        f'{"held-out mean/worst [m]":>23} | {"off":>7} | {"x off":>5} | {"<-0.5":>5} | '
-        f'{"<-0.9":>5} | ok |'
+        f'| {"scenario":<22} | {"target":<40} | {"flat [m]":>8} | {"train mean/worst [m]":>20} | '
+        f'{"off":>7} | {"bound":>7} | {"x off":>5} | {"<-0.5":>5} | {"<-0.9":>5} | ok | '
+        f'{"held-out mean/worst [m]":>23} | {"off":>7} | {"bound":>7} | {"x off":>5} | '
+        f'{"<-0.5":>5} | {"<-0.9":>5} | ok |'
     )
     print(header)
     print('|' + '|'.join('-' * (len(part)) for part in header.split('|')[1:-1]) + '|')
@@ -160,7 +179,9 @@ def main() -> None:
             flat = r['flat_m'] if roads is TRAIN_ROADS else None
             ok = check(r, flat)
             cells.append(
-                f'{r["mean_m"]:9.3f}/{r["worst_m"]:9.3f} | {r["off_mean_m"]:7.3f} | '
+                (f'{flat:8.3f} | ' if roads is TRAIN_ROADS else '')
+                + f'{r["mean_m"]:9.3f}/{r["worst_m"]:9.3f} | {r["off_mean_m"]:7.3f} | '
+                f'{r["bound_mean_m"]:7.3f} | '
                 f'{r["worst_ratio"]:5.3f} | {100 * r["near_share"]:4.1f}% | '
                 f'{100 * r["locked_share"]:4.1f}% | {"yes" if ok else "NO ":<3}'
             )

@@ -1,6 +1,10 @@
 # CBM gain table in use: the default of the cbm node, simulate and braking_test (gain_table_file '').
-# GA-tuned in this model (25 -> 8 km/h, 70 bar step, class A road, seed 0), written by:
+# The bike controller schedules these entries on its friction estimate (surface auto).
+# Still round 1's table (the same entries as cbm_gains_round1.yaml): GA-tuned for the round-1 CBM
+# with the ideal sensor on one road (25 -> 8 km/h, 70 bar step, class A road, seed 0), written by:
 #   tune --surfaces dry,wet,snow,ice --seed 0 --population 50 --generations 30 --output runs/tune-0
+# Not re-tuned for the bike controller: round 2's GA runs on it (README "Tuning": robust CVaR,
+# training split of ga.yaml, 16 x 6, seed 0) were not better on issue 9's held-out roads.
 # The thesis's own table 3.4 is kept beside it in cbm_gains_thesis.yaml for comparison.
 surfaces:
   dry:

@@ -259,16 +259,29 @@ def test_killing_the_controller_during_a_release_restores_rider_braking(
             f'received {1e3 * (received_s - killed_s):.1f} ms after it'
         )
         assert fail_safe_s - killed_s <= KILL_TO_FAIL_SAFE_S
-        # the plant, fed the de-energised valves, builds pressure again
-        assert spin_until(
-            ros_executor,
-            lambda: any(stamp_seconds(s.header.stamp) > fail_safe_s + 0.1 for s in plant_states),
-            REPLY_TIMEOUT_S,
-        )
+
+        # the plant, fed the de-energised valves, builds pressure again. Judged on its states
+        # from the first one with those valves on, not at a fixed stamp after the fail-safe: a
+        # plant catching up after a stall of a loaded VM runs its periods back to back before it
+        # reads the fail-safe ValveState (seen on CI: 59 ms of stamps behind the wall clock)
+        def rider_braking() -> list[PlantState]:
+            later = [s for s in plant_states if stamp_seconds(s.header.stamp) > fail_safe_s]
+            first = next(
+                (k for k, s in enumerate(later) if s.hold_valve_open and not s.release_valve_open),
+                None,
+            )
+            return [] if first is None else later[first:]
+
+        def pressure_built() -> bool:
+            braking = rider_braking()
+            return bool(braking) and (
+                braking[-1].caliper_pressure_bar > braking[0].caliper_pressure_bar + 2.0
+            )
+
+        assert spin_until(ros_executor, pressure_built, REPLY_TIMEOUT_S), 'no pressure rise'
         before = [s for s in plant_states if stamp_seconds(s.header.stamp) <= fail_safe_s]
-        after = [s for s in plant_states if stamp_seconds(s.header.stamp) > fail_safe_s + 0.05]
         assert before[-1].release_valve_open  # still releasing at the fail-safe
-        assert after[0].hold_valve_open and not after[0].release_valve_open
-        assert after[-1].caliper_pressure_bar > before[-1].caliper_pressure_bar + 2.0
+        # once applied, the de-energised valves stay: nothing commands them any more
+        assert all(s.hold_valve_open and not s.release_valve_open for s in rider_braking())
     finally:
         stop(processes)

@@ -56,7 +56,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import ParameterDescriptor, ParameterType
 from rclpy.clock import Clock, ClockType
 from rclpy.exceptions import InvalidParameterTypeException
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
@@ -66,6 +66,7 @@ from std_msgs.msg import Bool
 from ebike_abs_controller.node_params import (
     EXIT_BAD_PARAMETER,
     RCLError,
+    make_executor,
     rcl_error_text,
     ros_arguments_problem,
     warn_unknown_overrides,
@@ -441,7 +442,10 @@ def main(args: list[str] | None = None) -> int:
     try:
         recorder = Recorder()
         warn_unknown_overrides(recorder, ros_args)
-        executor = SingleThreadedExecutor()
+        # the nodes' executor (EventsExecutor): the SingleThreadedExecutor rebuilt its wait set
+        # for every message and fell behind two 1 kHz lock-step episodes on 2 cores (a 12 s ice
+        # stop's bag held 4600 of its 12323 states when the episode ended)
+        executor = make_executor()
         executor.add_node(recorder)
         while stop.signal_name is None:
             executor.spin_once(timeout_sec=STOP_CHECK_PERIOD_S)

@@ -46,6 +46,26 @@ shared:
     slip_release_gate_factor: [0.0, 0.9]
     friction_runaway_margin: [0.9, 1.15]
 
+# tune --surfaces lift_off: the lift-off protection's thresholds (issue 11), one value for every
+# surface, the controller as a bike runs it (surface auto, two-wheel model: the pitch-safe supply
+# bound and pitch_over_penalty in the score), on the training scenarios of dry and wet, where the
+# pitch limit g (1 - lambda) L / h_G binds. Bounds: hold below 0.5 x the limit gives away a third
+# of the deceleration; above 1.3 it no longer protects (the bike tips at 1.0).
+lift_off:
+  surfaces: [dry, wet]
+  genes: [lift_off_hold_fraction, lift_off_release_fraction, lift_off_rear_drop_mps2,
+          lift_off_release_s]
+  params:
+    lift_off_hold_fraction: bike.supervisor.hold_fraction
+    lift_off_release_fraction: bike.supervisor.release_fraction
+    lift_off_rear_drop_mps2: bike.supervisor.rear_drop_mps2
+    lift_off_release_s: bike.supervisor.lift_release_s
+  bounds:
+    lift_off_hold_fraction: [0.5, 1.0]
+    lift_off_release_fraction: [0.7, 1.3]
+    lift_off_rear_drop_mps2: [0.5, 10.0]
+    lift_off_release_s: [0.005, 0.1]
+
 # Fitness of one candidate (smaller is better).
 fitness:
   kind: stop_distance               # stop_distance: braking distance to the stop speed (thesis);

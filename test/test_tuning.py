@@ -228,8 +228,8 @@ def test_genes_are_controller_settings_written_into_the_controller_parameters():
 
 def test_shared_genes_are_the_bike_pipelines_settings_for_every_surface():
     config = load_tuning_config()
-    space = config.shared
-    assert set(config.shared_surfaces) >= {'wet', 'snow', 'ice'}
+    space = config.gene_set(tuning.AUTO).space
+    assert set(config.gene_set(tuning.AUTO).surfaces) >= {'wet', 'snow', 'ice'}
     base = load_controller_settings().controller_params('cbm')  # surface auto
     genes = (space.lower + space.upper) / 2.0
     tuned = space.controller(base, genes)
@@ -242,7 +242,7 @@ def test_shared_genes_are_the_bike_pipelines_settings_for_every_surface():
     with pytest.raises(ConfigError, match='shared'):
         tune_surface(
             tuning.AUTO,
-            dataclasses.replace(config, shared=None),
+            dataclasses.replace(config, gene_sets={}),
             BatchRunner(),
             base,
             BatchRunner().model.simulation.default_scenario,

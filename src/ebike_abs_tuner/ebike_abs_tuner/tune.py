@@ -14,6 +14,9 @@ best/mean fitness, best gains, population and fitness), ``summary.json`` and, un
 ``config/ga.yaml``: the bike pipeline's thresholds, the controller running with ``surface:
 auto``) on the training scenarios of all the section's surfaces at once, and writes them as
 ``shared_settings.yaml`` (``ros__parameters`` for the ``cbm`` node's ``--params-file``).
+``--surfaces lift_off`` does the same for the lift-off protection's thresholds (section
+``lift_off``: dry and wet, where the pitch limit binds; two-wheel model) and writes
+``lift_off_settings.yaml``.
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import signal
 import sys
 import time
@@ -39,8 +43,11 @@ from ebike_abs_tuner.graph_episode import EpisodeRequest, GraphEpisodeError, run
 from ebike_abs_tuner.supply_bound import supply_bound
 from ebike_abs_tuner.tuning import (
     AUTO,
+    GENE_SET_SECTIONS,
+    LIFT_OFF,
     ROBUST_MODES,
     GenerationProgress,
+    GeneSet,
     SurfaceTuning,
     TuningConfig,
     gain_table,
@@ -49,7 +56,8 @@ from ebike_abs_tuner.tuning import (
 )
 
 GAIN_TABLE_FILE = 'cbm_gains.yaml'
-SHARED_SETTINGS_FILE = 'shared_settings.yaml'
+# the tuned gene sets of surface auto, as ros__parameters of the cbm node
+SETTINGS_FILES = {AUTO: 'shared_settings.yaml', LIFT_OFF: 'lift_off_settings.yaml'}
 HISTORY_FILE = 'ga_history.json'
 SUMMARY_FILE = 'summary.json'
 MAX_POPULATION = 10_000  # 200 times the thesis's 50: ~10 s per generation on 2 cores
@@ -85,7 +93,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         '--surfaces',
         default='wet,snow,ice',
-        help='comma-separated, of ' + ','.join((*SURFACES, AUTO)) + ' (auto: the shared settings)',
+        help='comma-separated, of '
+        + ','.join((*SURFACES, *GENE_SET_SECTIONS))
+        + ' (auto: the shared settings, lift_off: the lift-off thresholds; both surface auto)',
     )
     parser.add_argument('--seed', type=int, default=0, help='GA seed (same seed, same result)')
     parser.add_argument(
@@ -151,7 +161,7 @@ def build_parser() -> argparse.ArgumentParser:
 def parse_surfaces(text: str) -> list[str]:
     """Surfaces of a comma-separated list, each checked."""
     surfaces = [name.strip() for name in text.split(',') if name.strip()]
-    known = (*SURFACES, AUTO)
+    known = (*SURFACES, *GENE_SET_SECTIONS)
     unknown = [name for name in surfaces if name not in known]
     if not surfaces or unknown:
         raise ConfigError(f'--surfaces {text!r}: unknown {unknown or "(empty)"}; known {known}')
@@ -229,6 +239,10 @@ def run(args: argparse.Namespace) -> dict[str, object]:
     if args.model is not None:
         scenario = scenario.with_changes(model=args.model)
     overrides = {'lift_off_protection': False} if args.no_lift_off_protection else {}
+    if LIFT_OFF in surfaces and args.no_lift_off_protection:
+        raise ConfigError(
+            '--surfaces lift_off tunes the lift-off protection: drop --no-lift-off-protection'
+        )
     output: Path = args.output
     if output.exists():
         raise ConfigError(f'{output} exists already: choose another --output')
@@ -238,7 +252,7 @@ def run(args: argparse.Namespace) -> dict[str, object]:
     interrupted = None
     try:
         for surface in surfaces:
-            if surface == AUTO:  # the controller as a bike runs it, the gain table scheduled
+            if surface in GENE_SET_SECTIONS:  # as a bike runs it, the gain table scheduled
                 base = load_controller_settings(**overrides).controller_params('cbm')
             else:
                 base = load_controller_settings(surface=surface, **overrides).controller_params(
@@ -269,8 +283,10 @@ def run(args: argparse.Namespace) -> dict[str, object]:
     if table:
         save_gain_table(output / GAIN_TABLE_FILE, table, header=f'CBM gains tuned by {produced_by}')
     for r in results:
-        if r.surface == AUTO:
-            write_shared_settings(output / SHARED_SETTINGS_FILE, r, produced_by, config)
+        if r.surface in GENE_SET_SECTIONS:
+            write_settings(
+                output / SETTINGS_FILES[r.surface], r, produced_by, config.gene_set(r.surface)
+            )
     history = [history_record(r, config.search.gene_names) for r in results]
     (output / HISTORY_FILE).write_text(json.dumps(history, indent=1))
     summary: dict[str, object] = {
@@ -301,7 +317,7 @@ def run(args: argparse.Namespace) -> dict[str, object]:
         )
     if not args.no_graph:
         for r in results:
-            if r.surface == AUTO:
+            if r.surface in GENE_SET_SECTIONS:
                 continue  # the graph re-check takes gain-table gains
             summary['surfaces'][r.surface]['graph'] = recheck_on_graph(
                 scenario.with_changes(surface=r.surface), r.gains, output / f'{r.surface}-best'
@@ -312,23 +328,23 @@ def run(args: argparse.Namespace) -> dict[str, object]:
 
 
 def base_scenario(scenario: Scenario, surface: str) -> Scenario:
-    """The default scenario on ``surface`` (auto: the default scenario as it is)."""
-    return scenario if surface == AUTO else scenario.with_changes(surface=surface)
+    """The default scenario on ``surface`` (a gene set: the default scenario as it is)."""
+    return scenario if surface in GENE_SET_SECTIONS else scenario.with_changes(surface=surface)
 
 
-def write_shared_settings(
-    path: Path, result: SurfaceTuning, produced_by: str, config: TuningConfig
-) -> None:
-    """The tuned shared settings as ``ros__parameters`` of the ``cbm`` node, with their origin."""
+def write_settings(path: Path, result: SurfaceTuning, produced_by: str, gene_set: GeneSet) -> None:
+    """A tuned gene set as ``ros__parameters`` of the ``cbm`` node, with its origin."""
     values = {
         name: round(float(value), 4)
         for name, value in result.gains.items()
-        if name in config.shared.gene_names
+        if name in gene_set.space.gene_names
     }
+    test = result.test_kpis.get('fitness', math.nan)
     header = (
-        f'# shared settings of the bike controller (surface auto) tuned by {produced_by}\n'
-        f'# on the training scenarios of {", ".join(config.shared_surfaces)}; fitness '
-        f'{result.fitness:.4f}\n'
+        f'# {result.surface} settings of the bike controller (surface auto) tuned by '
+        f'{produced_by}\n# on the training scenarios of {", ".join(gene_set.surfaces)}; fitness '
+        f'train {result.fitness:.4f}, test {test:.4f} (hand-set defaults on the test split: '
+        f'{result.baseline_test_kpis.get("fitness", math.nan):.4f})\n'
     )
     path.write_text(header + yaml.safe_dump({'/**': {'ros__parameters': values}}, sort_keys=False))
 
@@ -348,7 +364,7 @@ def format_summary(summary: dict[str, object]) -> str:
     ]
     for surface, entry in summary['surfaces'].items():
         gains, batch = entry['gains'], entry['batch']
-        if surface == AUTO:
+        if surface in GENE_SET_SECTIONS:
             settings = ', '.join(f'{name} {value:.4g}' for name, value in gains.items())
             lines.append(
                 f'{surface:<8}{settings} (default scenario on {entry["scenario_surface"]}: '
@@ -410,9 +426,9 @@ def main(argv: list[str] | None = None) -> int:
         signal.signal(signal.SIGTERM, previous)
     print(format_summary(summary))
     written = [
-        p.name
-        for p in (args.output / GAIN_TABLE_FILE, args.output / SHARED_SETTINGS_FILE)
-        if p.exists()
+        name
+        for name in (GAIN_TABLE_FILE, *SETTINGS_FILES.values())
+        if (args.output / name).exists()
     ]
     print(f'[tune] wrote {", ".join(written)}, {HISTORY_FILE}, {SUMMARY_FILE} in {args.output}')
     return 0

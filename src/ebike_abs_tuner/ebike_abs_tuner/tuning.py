@@ -75,8 +75,12 @@ FITNESS_KINDS = ('stop_distance', 'window_distance')
 ROBUST_MODES = ('none', 'mean', 'worst', 'cvar')
 DEEP_SLIP = {'dry': -0.5, 'wet': -0.5, 'snow': -0.9, 'ice': -0.9}  # issue 10's thresholds
 GAIN_NAMES = ('k1_mps2', 'release_delay_s', 'k3_mps2')
-# tune_surface's name for the adaptive controller's shared settings (surface auto)
+# tune_surface's names for settings of the adaptive controller (surface auto) that hold one value
+# for every surface, each the section of config/ga.yaml holding its gene set: the shared settings
+# of the bike pipeline and the lift-off protection's thresholds
 AUTO = 'auto'
+LIFT_OFF = 'lift_off'
+GENE_SET_SECTIONS = {AUTO: 'shared', LIFT_OFF: 'lift_off'}
 
 
 @dataclass(frozen=True)
@@ -103,12 +107,19 @@ class SearchSpace:
             raise ConfigError(f'search genes {unknown} are not controller settings')
         if self.tie_k1_k3 and 'k1_mps2' not in self.genes:
             raise ConfigError('tie_k1_k3 needs the gene k1_mps2')
+        ranges = {f.name: f.metadata for f in dataclasses.fields(ControllerSettings)}
         for name in self.gene_names:
             if name not in self.bounds:
                 raise ConfigError(f'search bounds lack {name!r}')
             low, high = self.bounds[name]
             if not (math.isfinite(low) and math.isfinite(high) and low < high):
                 raise ConfigError(f'search bounds of {name}: [{low}, {high}] is not low < high')
+            minimum, maximum = ranges[name].get('minimum'), ranges[name].get('maximum')
+            if (minimum is not None and low < minimum) or (maximum is not None and high > maximum):
+                raise ConfigError(
+                    f"search bounds of {name}: [{low}, {high}] leave the setting's range "
+                    f'[{minimum}, {maximum}]'
+                )
 
     @property
     def gene_names(self) -> tuple[str, ...]:
@@ -176,6 +187,24 @@ class FitnessSettings:
 
 
 @dataclass(frozen=True)
+class GeneSet:
+    """Settings every surface shares, tuned with ``surface: auto`` (a section like ``shared``).
+
+    ``space``: the genes; ``surfaces``: the surfaces whose training scenarios score them together.
+    """
+
+    space: SearchSpace
+    surfaces: tuple[str, ...]
+
+    def __post_init__(self) -> None:
+        unknown = [name for name in self.surfaces if name not in DEEP_SLIP]
+        if not self.surfaces or unknown:
+            raise ConfigError(
+                f'gene set surfaces {list(self.surfaces)}: unknown {unknown or "(empty)"}'
+            )
+
+
+@dataclass(frozen=True)
 class TuningConfig:
     """``config/ga.yaml``: GA settings, search space and fitness."""
 
@@ -184,10 +213,19 @@ class TuningConfig:
     fitness: FitnessSettings
     train: SplitSettings
     test: SplitSettings
-    # surface auto: the settings every surface shares (section shared of config/ga.yaml), scored
-    # on the training scenarios of all of shared_surfaces together
-    shared: SearchSpace | None = None
-    shared_surfaces: tuple[str, ...] = ()
+    # the gene sets of surface auto by section name (GENE_SET_SECTIONS): shared (the bike
+    # pipeline's settings), lift_off (the lift-off protection's thresholds)
+    gene_sets: Mapping[str, GeneSet] = dataclasses.field(default_factory=dict)
+
+    def gene_set(self, target: str) -> GeneSet:
+        """The gene set tuned as ``target`` (:data:`AUTO` or :data:`LIFT_OFF`)."""
+        section = GENE_SET_SECTIONS[target]
+        if section not in self.gene_sets or self.fitness.robust == 'none':
+            raise ConfigError(
+                f'{target} needs the section {section} (genes, bounds, surfaces) of '
+                'config/ga.yaml and a robust fitness'
+            )
+        return self.gene_sets[section]
 
 
 def load_tuning_config(path: str | Path | None = None) -> TuningConfig:
@@ -204,18 +242,11 @@ def load_tuning_config(path: str | Path | None = None) -> TuningConfig:
             genes=tuple(search.get('genes', GAIN_NAMES)),
             params=dict(search.get('params') or {}),
         )
-        shared, shared_surfaces = None, ()
-        if data.get('shared'):
-            section = data['shared']
-            shared = SearchSpace(
-                tie_k1_k3=False,
-                bounds={
-                    name: tuple(float(v) for v in pair) for name, pair in section['bounds'].items()
-                },
-                genes=tuple(section['genes']),
-                params=dict(section.get('params') or {}),
-            )
-            shared_surfaces = tuple(section['surfaces'])
+        gene_sets = {
+            name: _gene_set(data[name], f'{path}:{name}')
+            for name in GENE_SET_SECTIONS.values()
+            if data.get(name)
+        }
         fitness = FitnessSettings(**data['fitness'])
         train = SplitSettings.from_mapping(data['scenarios']['train'], f'{path}:scenarios.train')
         test = SplitSettings.from_mapping(data['scenarios']['test'], f'{path}:scenarios.test')
@@ -232,9 +263,28 @@ def load_tuning_config(path: str | Path | None = None) -> TuningConfig:
         fitness=fitness,
         train=train,
         test=test,
-        shared=shared,
-        shared_surfaces=shared_surfaces,
+        gene_sets=gene_sets,
     )
+
+
+def _gene_set(section: Mapping, where: str) -> GeneSet:
+    """A gene-set section (``genes``, ``params``, ``bounds``, ``surfaces``) of config/ga.yaml."""
+    try:
+        return GeneSet(
+            space=SearchSpace(
+                tie_k1_k3=False,
+                bounds={
+                    name: tuple(float(v) for v in pair) for name, pair in section['bounds'].items()
+                },
+                genes=tuple(section['genes']),
+                params=dict(section.get('params') or {}),
+            ),
+            surfaces=tuple(section['surfaces']),
+        )
+    except KeyError as error:
+        raise ConfigError(f'{where}: missing key {error}') from None
+    except ConfigError as error:
+        raise ConfigError(f'{where}: {error}') from None
 
 
 def with_gains(
@@ -544,21 +594,19 @@ def tune_surface(
 
     Robust: the fitness is scored on the surface's training scenarios; after every generation
     the best candidate so far is also scored on the test scenarios (reported, never selected on).
-    ``surface`` :data:`AUTO`: the genes are ``config.shared`` (settings every surface shares,
-    ``base_controller`` with ``surface: auto``), scored on the training scenarios of all of
-    ``config.shared_surfaces`` at once (robust modes only); ``scenario`` keeps its surface.
+    ``surface`` :data:`AUTO` or :data:`LIFT_OFF`: the genes are that gene set of ``config``
+    (settings every surface shares, ``base_controller`` with ``surface: auto``; :data:`AUTO`: the
+    bike pipeline's, :data:`LIFT_OFF`: the lift-off protection's thresholds), scored on the
+    training scenarios of all of its surfaces at once (robust modes only); ``scenario`` keeps its
+    surface.
     """
     started = time.perf_counter()
     robust = config.fitness.robust != 'none'
     space = config.search
     surfaces = [surface]
-    if surface == AUTO:
-        if config.shared is None or not config.shared_surfaces or not robust:
-            raise ConfigError(
-                'surface auto needs the section shared (genes, bounds, surfaces) of '
-                'config/ga.yaml and a robust fitness'
-            )
-        space, surfaces = config.shared, list(config.shared_surfaces)
+    if surface in GENE_SET_SECTIONS:
+        gene_set = config.gene_set(surface)
+        space, surfaces = gene_set.space, list(gene_set.surfaces)
     else:
         scenario = scenario.with_changes(surface=surface)
     sets = scenario_sets(config.train, config.test, surfaces, scenario) if robust else None
@@ -623,7 +671,7 @@ def tune_surface(
 
 
 def gain_table(results: Sequence[SurfaceTuning], seed: int | None) -> dict[str, SurfaceGains]:
-    """The per-surface gain table (like thesis table 3.4) of tuning results (auto left out)."""
+    """The per-surface gain table (like thesis table 3.4) of tuning results (gene sets left out)."""
     return {
         r.surface: SurfaceGains(
             k1_mps2=round(r.gains['k1_mps2'], 3),
@@ -634,5 +682,5 @@ def gain_table(results: Sequence[SurfaceTuning], seed: int | None) -> dict[str, 
             fitness=round(r.fitness, 4),
         )
         for r in results
-        if r.surface != AUTO
+        if r.surface not in GENE_SET_SECTIONS
     }

@@ -11,8 +11,10 @@ and < -0.9, with the issue's target and whether it is met.
 Issue 9's targets are for the single-wheel model (no pitch; ``--model two_wheel`` to change), so
 this table runs with ``lift_off_protection: false`` (issue 11: its pitch-safe bound replaces the
 wet target when the protection is on); ``--lift-off-protection`` runs it with the protection
-instead. A second table (issue 11) runs dry and wet on the two-wheel model, flat road, with the
-protection on and off and ABS off: distance, pitch-over, largest rear lift.
+instead. A second table (issue 11) runs dry and wet on the two-wheel model, flat road, 25 km/h 70
+bar and 45 km/h 100 bar, with the protection on (``--set`` applies: e.g. tuned lift-off thresholds)
+and off and ABS off: distance against the pitch-safe supply bound, pitch-over, largest rear lift
+(``--rows lift-off``: this table alone).
 
     python bench/acceptance_bike.py                # about 2-4 minutes on 2 cores
 """
@@ -26,6 +28,7 @@ import yaml
 
 from ebike_abs_controller.controller import load_controller_settings
 from ebike_abs_tuner.batch_runner import (
+    K_DISTANCE_M,
     K_END_TIME_S,
     K_MAX_REAR_LIFT_M,
     K_NEAR_LOCK_TIME_S,
@@ -36,6 +39,7 @@ from ebike_abs_tuner.batch_runner import (
 from ebike_abs_tuner.supply_bound import supply_bound
 
 TRAIN_ROADS = (('flat', 0), ('A', 0), ('A', 1), ('A', 2))
+LIFT_OFF_ROWS = 'lift-off'  # --rows lift-off: only issue 11's table
 
 
 def held_out_roads(seeds: list[int]) -> tuple[tuple[str, int], ...]:
@@ -135,7 +139,11 @@ def main() -> None:
     parser.add_argument('--held-out-seeds', default='100,101,102,103,104')
     parser.add_argument('--lift-off-protection', action='store_true')
     parser.add_argument('--model', default='single_wheel', choices=('single_wheel', 'two_wheel'))
-    parser.add_argument('--rows', default='', help='comma-separated row-name prefixes to run')
+    parser.add_argument(
+        '--rows',
+        default='',
+        help=f"comma-separated row-name prefixes to run ({LIFT_OFF_ROWS}: issue 11's table)",
+    )
     parser.add_argument(
         '--set',
         action='append',
@@ -151,12 +159,22 @@ def main() -> None:
         overrides[name] = yaml.safe_load(value)
     if args.gain_table:
         overrides['gain_table_file'] = args.gain_table
-    held_out = held_out_roads([int(s) for s in args.held_out_seeds.split(',')])
     runner = BatchRunner()
+    wanted = [prefix for prefix in args.rows.split(',') if prefix]
+    if not wanted or any(prefix != LIFT_OFF_ROWS for prefix in wanted):
+        issue9_table(runner, args, overrides, wanted)
+    if not wanted or LIFT_OFF_ROWS in wanted:
+        lift_off_table(runner, overrides)
+
+
+def issue9_table(
+    runner: BatchRunner, args: argparse.Namespace, overrides: dict, wanted: list[str]
+) -> None:
+    """Issue 9's rows (those starting with a prefix of ``wanted``; all when it is empty)."""
+    held_out = held_out_roads([int(s) for s in args.held_out_seeds.split(',')])
     settings = load_controller_settings(lift_off_protection=args.lift_off_protection, **overrides)
     bike = settings.controller_params('cbm')
     off = settings.controller_params('none')
-    wanted = [prefix for prefix in args.rows.split(',') if prefix]
     print(
         f'bike controller, tone wheels, surface auto, {args.model}, lift_off_protection '
         f'{args.lift_off_protection}; train: {len(TRAIN_ROADS)} roads, held out: '
@@ -186,28 +204,50 @@ def main() -> None:
                 f'{100 * r["locked_share"]:4.1f}% | {"yes" if ok else "NO ":<3}'
             )
         print(f'| {name:<22} | {target:<40} | ' + ' | '.join(cells) + ' |', flush=True)
-    if wanted:
-        return
-    print('\nissue 11: two-wheel model, flat road, 25 km/h, 70 bar')
-    print('| surface | controller | distance [m] | pitch over | max rear lift [m] |')
-    print('|---|---|---:|---|---:|')
+
+
+def lift_off_table(runner: BatchRunner, overrides: dict) -> None:
+    """Issue 11's acceptance: dry and wet, flat road, two-wheel model, 25 km/h 70 bar and 45 km/h
+    100 bar steps; ABS off, the bike controller with the protection on (with ``--set``) and off,
+    against the pitch-safe supply bound. Protection on: no pitch-over, rear lift <= 5 cm,
+    <= 1.05 x the bound."""
+    print('\nissue 11: two-wheel model, flat road, lever step, pitch-safe supply bound')
+    print(
+        '| surface | speed [km/h], lever [bar] | controller | distance [m] | x bound | pitch over '
+        '| max rear lift [m] | ok |'
+    )
+    print('|---|---|---|---:|---:|---|---:|---|')
     base = runner.model.simulation.default_scenario
-    protected = load_controller_settings(lift_off_protection=True).controller_params('cbm')
-    expert = load_controller_settings(lift_off_protection=False).controller_params('cbm')
+    protected = load_controller_settings(lift_off_protection=True, **overrides)
+    expert = load_controller_settings(lift_off_protection=False, **overrides)
+    controllers = (
+        ('ABS off', protected.controller_params('none')),
+        ('bike, protection on', protected.controller_params('cbm')),
+        ('bike, protection off', expert.controller_params('cbm')),
+    )
     for surface in ('dry', 'wet'):
-        scenario = base.with_changes(surface=surface, road_class='flat', model='two_wheel')
-        for label, params in (
-            ('ABS off', off),
-            ('bike, protection on', protected),
-            ('bike, protection off', expert),
-        ):
-            result = runner.run([scenario], [params])
-            kpis = result.kpis[0]
-            print(
-                f'| {surface} | {label} | {kpis[0]:.3f} | '
-                f'{"yes" if kpis[K_PITCH_OVER] > 0.5 else "no"} | {kpis[K_MAX_REAR_LIFT_M]:.3f} |',
-                flush=True,
+        for speed_kmh, lever_bar in ((25.0, 70.0), (45.0, 100.0)):
+            scenario = base.with_changes(
+                surface=surface,
+                road_class='flat',
+                model='two_wheel',
+                initial_speed_kmh=speed_kmh,
+                lever_pressure_bar=lever_bar,
+                lever_rise_time_s=0.0,
             )
+            bound = supply_bound(runner, [scenario]).braking_distance_m[0]
+            for label, params in controllers:
+                kpis = runner.run([scenario], [params]).kpis[0]
+                pitched = kpis[K_PITCH_OVER] > 0.5
+                ratio = kpis[K_DISTANCE_M] / bound
+                ok = not pitched and kpis[K_MAX_REAR_LIFT_M] <= 0.05 and ratio <= 1.05
+                print(
+                    f'| {surface} | {speed_kmh:g}, {lever_bar:g} | {label} | '
+                    f'{kpis[K_DISTANCE_M]:.3f} | {ratio:.3f} | {"yes" if pitched else "no"} | '
+                    f'{kpis[K_MAX_REAR_LIFT_M]:.3f} | '
+                    f'{("yes" if ok else "NO") if label == "bike, protection on" else "-"} |',
+                    flush=True,
+                )
 
 
 if __name__ == '__main__':

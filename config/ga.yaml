@@ -76,6 +76,7 @@ fitness:
   # training scenarios below, mean | worst | cvar of the per-scenario score
   #   d / supply bound + deep_slip_penalty * (time at deep slip) / (stop time)
   #                    + abs_off_penalty * max(0, d / ABS off - 1) (+ pitch_over_penalty)
+  #                    (+ rear_lift_penalty if the rear wheel lifted more than rear_lift_limit_m)
   # deep slip: below -0.5 on dry and wet, below -0.9 on snow and ice (issue 10).
   # cvar: the mean of the worst cvar_fraction of the scenarios (see tuning.py for why).
   robust: cvar
@@ -85,6 +86,8 @@ fitness:
   deep_slip_penalty: 8.0
   abs_off_penalty: 5.0              # per unit longer than ABS off (5 % longer: +0.25)
   pitch_over_penalty: 10.0          # a rider thrown over the bar (two-wheel model)
+  rear_lift_penalty: 5.0            # a rear wheel lifted beyond issue 11's limit ...
+  rear_lift_limit_m: 0.05           # ... of 5 cm (a pitch-over lifts it too: 10 + 5)
   cut_locked_after_s: 0.2           # hopeless candidates: cut once locked this long ...
   distance_cap_factor: 2.0          # ... or beyond this factor of max(ABS off, supply bound)
 

@@ -1,13 +1,16 @@
 """Issue 11: the lift-off protection's thresholds tuned by the GA (``tune --surfaces lift_off``)."""
 
+import dataclasses
 import json
 
+import numpy as np
 import pytest
 import yaml
 
 from ebike_abs_controller.controller import load_controller_settings
 from ebike_abs_tuner import tune, tuning
-from ebike_abs_tuner.tuning import load_tuning_config
+from ebike_abs_tuner.batch_runner import K_MAX_REAR_LIFT_M, K_PITCH_OVER, BatchRunner
+from ebike_abs_tuner.tuning import ScenarioScorer, load_tuning_config
 
 LIFT_OFF_GENES = (
     'lift_off_hold_fraction',
@@ -96,3 +99,23 @@ def test_tune_lift_off_refuses_the_expert_mode(tmp_path, capsys):
     argv = ['--surfaces', 'lift_off', '--no-lift-off-protection', '--output', str(tmp_path / 'o')]
     assert tune.main(argv) == 2
     assert 'no-lift-off-protection' in capsys.readouterr().err
+
+
+def test_a_rear_wheel_lifted_beyond_5_cm_is_penalised_a_pitch_over_too():
+    runner = BatchRunner()  # two-wheel model, tone wheels
+    scenario = runner.model.simulation.default_scenario.with_changes(
+        surface='dry', road_class='flat', model='two_wheel'
+    )
+    fitness = load_tuning_config().fitness
+    assert fitness.rear_lift_limit_m == 0.05 and fitness.rear_lift_penalty > 0.0
+    protected = load_controller_settings().controller_params('cbm')
+    expert = load_controller_settings(lift_off_protection=False).controller_params('cbm')
+    off = dataclasses.replace(protected, kind='none')
+    scorer = ScenarioScorer(runner, [scenario], off, fitness)
+    result = scorer.run([protected, expert])
+    lift = result.kpis[:, K_MAX_REAR_LIFT_M]
+    assert lift[0] <= 0.05 < lift[1] and result.kpis[1, K_PITCH_OVER] > 0.5
+    scores = scorer.scores(result)[0]
+    scorer.settings = dataclasses.replace(fitness, rear_lift_penalty=0.0)
+    unpenalised = scorer.scores(result)[0]
+    np.testing.assert_allclose(scores - unpenalised, [0.0, fitness.rear_lift_penalty])

@@ -385,6 +385,7 @@ def format_summary(summary: dict[str, object]) -> str:
         lines.append(
             f'{"surface":<8}{"split":<7}{"n":>4}{"fitness":>9}{"eps mean":>10}{"eps worst":>11}'
             f'{"bound mean [m]":>16}{">ABS off":>10}{"deep slip":>11}{"locked":>8}'
+            f'{"pitched":>9}{"lift>lim":>10}{"max lift [m]":>14}'
         )
         for surface, entry in robust:
             for split in ('train', 'test', 'shipped_gains_test'):
@@ -397,6 +398,8 @@ def format_summary(summary: dict[str, object]) -> str:
                     f'{k["epsilon_mean"]:>10.4f}{k["epsilon_worst"]:>11.4f}'
                     f'{k["supply_bound_mean_m"]:>16.3f}{k["longer_than_abs_off"]:>10}'
                     f'{k["deep_slip_fraction_mean"]:>11.4f}{k["locked"]:>8}'
+                    f'{k["pitch_over"]:>9}{k["rear_lift_over_limit"]:>10}'
+                    f'{k["max_rear_lift_m"]:>14.3f}'
                 )
     lines.append(f'total {summary["elapsed_s"]:.1f} s')
     return '\n'.join(lines)

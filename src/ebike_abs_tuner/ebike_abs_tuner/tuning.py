@@ -18,17 +18,20 @@ of the surface (:mod:`ebike_abs_tuner.scenario_distribution`, ``scenarios.train`
 
     score = d / d_bound + w_deep * t_deep / t_stop + w_off * max(0, d / d_off - 1)
             (+ pitch_over_penalty if the bike pitched over)
+            (+ rear_lift_penalty if the rear wheel lifted more than rear_lift_limit_m)
 
 with ``d_bound`` the scenario's supply bound (:mod:`ebike_abs_tuner.supply_bound`), ``t_deep`` the
 time at slip below -0.5 (dry, wet) or -0.9 (snow, ice), ``d_off`` the ABS-off stop (left out when
-ABS off pitched over: no yardstick then). The supply bounds and ABS-off stops of the scenarios are
-computed once; every candidate sees the same scenarios (common random numbers), and hopeless
-episodes are cut short as above. The scores are aggregated over the scenarios as their mean, their
-worst, or (default) their CVaR: the mean of the worst ``cvar_fraction`` (20 %). CVaR is the
-choice because the mean lets a candidate buy a few locked or longer-than-ABS-off stops with many
-slightly shorter ones, which is exactly the overfitting a robust tune must avoid, while the worst
-case alone hangs the whole search on one scenario (often one no gain can fix) and is noisy. The
-test scenarios (``scenarios.test``) are never scored during the search; their KPIs are reported.
+ABS off pitched over: no yardstick then), the rear-lift limit issue 11's 5 cm (a stop that lifts
+the rear wheel 30 cm without pitching over is no success either). The supply bounds and ABS-off
+stops of the scenarios are computed once; every candidate sees the same scenarios (common random
+numbers), and hopeless episodes are cut short as above. The scores are aggregated over the
+scenarios as their mean, their worst, or (default) their CVaR: the mean of the worst
+``cvar_fraction`` (20 %). CVaR is the choice because the mean lets a candidate buy a few locked or
+longer-than-ABS-off stops with many slightly shorter ones, which is exactly the overfitting a
+robust tune must avoid, while the worst case alone hangs the whole search on one scenario (often
+one no gain can fix) and is noisy. The test scenarios (``scenarios.test``) are never scored during
+the search; their KPIs are reported.
 """
 
 from __future__ import annotations
@@ -53,6 +56,7 @@ from ebike_abs_tuner.batch_runner import (
     K_END_TIME_S,
     K_LOCKED,
     K_LOCKED_TIME_S,
+    K_MAX_REAR_LIFT_M,
     K_MEAN_DECEL_MPS2,
     K_NEAR_LOCK_TIME_S,
     K_PITCH_OVER,
@@ -162,6 +166,8 @@ class FitnessSettings:
     deep_slip_penalty: float = 2.0
     abs_off_penalty: float = 5.0
     pitch_over_penalty: float = 10.0
+    rear_lift_penalty: float = 5.0
+    rear_lift_limit_m: float = 0.05  # issue 11: the rear wheel lifts at most 5 cm
 
     def __post_init__(self) -> None:
         if self.kind not in FITNESS_KINDS:
@@ -176,6 +182,8 @@ class FitnessSettings:
             'deep_slip_penalty',
             'abs_off_penalty',
             'pitch_over_penalty',
+            'rear_lift_penalty',
+            'rear_lift_limit_m',
         ):
             value = getattr(self, name)
             if not isinstance(value, (int, float)) or not value >= 0.0:
@@ -399,6 +407,8 @@ class ScenarioScorer:
             + settings.deep_slip_penalty * deep_fraction
             + settings.abs_off_penalty * longer
             + settings.pitch_over_penalty * (kpis[:, :, K_PITCH_OVER] > 0.5)
+            + settings.rear_lift_penalty
+            * (kpis[:, :, K_MAX_REAR_LIFT_M] > settings.rear_lift_limit_m)
         )
 
     def _deep_time(self, kpis: np.ndarray) -> np.ndarray:
@@ -457,6 +467,10 @@ class ScenarioScorer:
             ),
             'locked': int(np.count_nonzero(kpis[:, K_LOCKED] > 0.5)),
             'pitch_over': int(np.count_nonzero(kpis[:, K_PITCH_OVER] > 0.5)),
+            'max_rear_lift_m': float(kpis[:, K_MAX_REAR_LIFT_M].max()),
+            'rear_lift_over_limit': int(
+                np.count_nonzero(kpis[:, K_MAX_REAR_LIFT_M] > self.settings.rear_lift_limit_m)
+            ),
         }
 
 

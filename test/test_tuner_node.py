@@ -7,6 +7,7 @@ from rclpy.exceptions import InvalidParameterValueException
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSDurabilityPolicy, QoSProfile, QoSReliabilityPolicy
 
+from ebike_abs_controller.config import ConfigError
 from ebike_abs_controller.gain_table import load_gain_table
 from ebike_abs_msgs.msg import GenerationReport
 from ebike_abs_tuner.tuner_node import TunerNode
@@ -72,3 +73,9 @@ def test_tuner_reports_every_generation_and_writes_the_gain_table(
 def test_tuner_refuses_out_of_range_parameters(ros_context):
     with pytest.raises(InvalidParameterValueException, match='population'):
         TunerNode(context=ros_context, parameter_overrides=overrides(population=1))
+
+
+@pytest.mark.parametrize('gene_set', ['auto', 'lift_off'])
+def test_tuner_refuses_the_gene_sets_that_tune_alone_tunes(ros_context, gene_set):
+    with pytest.raises(ConfigError, match=f'tune --surfaces {gene_set}'):
+        TunerNode(context=ros_context, parameter_overrides=overrides(surfaces=[gene_set]))

@@ -39,6 +39,7 @@ from ebike_abs_tuner import tune
 from ebike_abs_tuner.batch_runner import BatchRunner
 from ebike_abs_tuner.genetic_algorithm import GenerationResult, GeneticAlgorithm
 from ebike_abs_tuner.tuning import (
+    GENE_SET_SECTIONS,
     GenerationProgress,
     SurfaceTuning,
     TuningConfig,
@@ -115,6 +116,12 @@ class TunerNode(Node):
         )
         value = {name: self.get_parameter(name).value for name in names}
         surfaces = tune.parse_surfaces(','.join(value['surfaces']))
+        gene_sets = [name for name in surfaces if name in GENE_SET_SECTIONS]
+        if gene_sets:
+            raise ConfigError(
+                f'surfaces {gene_sets}: the tuner node tunes gain-table entries; '
+                f'tune --surfaces {gene_sets[0]} tunes that gene set'
+            )
         if value['evaluator'] not in EVALUATORS:
             raise ConfigError(f'evaluator {value["evaluator"]!r} is not one of {list(EVALUATORS)}')
         runners = [name for name in value['episode_runners'] if name]

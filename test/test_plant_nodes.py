@@ -38,9 +38,11 @@ from ebike_abs_controller.node_params import (
     StepKind,
     classify_step,
     make_executor,
+    request_stop,
     seconds_stamp,
     spin,
     stamp_seconds,
+    stop_requested,
 )
 from ebike_abs_msgs.msg import PlantState, ValveCommand, ValveState, WheelSpeed
 from ebike_abs_plant import bike_dynamics as bd
@@ -323,7 +325,7 @@ def test_lockstep_timeout_fails_loudly():
         )
         executor.add_node(plant)
         started = time.monotonic()
-        assert spin_until(executor, lambda: not context.ok(), TIMEOUT_S)
+        assert spin_until(executor, lambda: stop_requested(plant), TIMEOUT_S)
         assert time.monotonic() - started >= 0.3
         assert plant.phase is Phase.FAILED and plant.exit_code == EXIT_LOCKSTEP_TIMEOUT
         assert plant.episode.step == 0
@@ -786,3 +788,22 @@ def test_spin_raises_an_executor_error_while_running():
             assert context.ok()
         finally:
             node.destroy_node()
+
+
+def test_spin_returns_when_its_node_requests_a_stop_and_leaves_the_context_up():
+    with private_context() as context:
+        node = Node('stops_itself', context=context)
+        fired = []
+
+        def on_timer() -> None:
+            fired.append(True)
+            if len(fired) == 3:
+                request_stop(node, 7)
+
+        node.create_timer(0.01, on_timer)
+        try:
+            spin(node, make_executor(context))
+            assert context.ok()  # run_node shuts it down after the executor returned
+        finally:
+            node.destroy_node()
+        assert len(fired) == 3 and node.exit_code == 7

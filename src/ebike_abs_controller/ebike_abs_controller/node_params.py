@@ -251,14 +251,33 @@ def make_executor(context: Context | None = None) -> Executor:
     raise ConfigError(f'{EXECUTOR_ENV}={kind!r} is not one of {list(EXECUTORS)}')
 
 
-def spin(node: Node, executor: Executor) -> None:
-    """Run ``node``'s callbacks in ``executor`` until its context shuts down.
+def request_stop(node: Node, exit_code: int) -> None:
+    """Ask the loop spinning ``node`` to return after this callback, with ``exit_code``.
 
-    Same as :func:`rclpy.spin` except for the finite wait per turn (see ``SPIN_TIMEOUT_S``).
+    A node that ends itself (an episode done, a lock-step or start timeout) calls this from its
+    callback instead of shutting its context down there: shutting the context down while the
+    EventsExecutor is dispatching that very callback crashed the plant process now and then
+    (exit code -11 after a lock-step timeout, seen under load). The context is then shut down by
+    ``run_node`` after the executor has returned.
+    """
+    node.exit_code = exit_code
+    node.stop_requested = True
+
+
+def stop_requested(node: Node) -> bool:
+    """Whether ``node`` asked to stop (:func:`request_stop`)."""
+    return bool(getattr(node, 'stop_requested', False))
+
+
+def spin(node: Node, executor: Executor) -> None:
+    """Run ``node``'s callbacks in ``executor`` until its context shuts down or it asks to stop.
+
+    Same as :func:`rclpy.spin` except for the finite wait per turn (see ``SPIN_TIMEOUT_S``) and
+    the node's own stop request (:func:`request_stop`).
     """
     executor.add_node(node)
     try:
-        while executor.context.ok():
+        while executor.context.ok() and not stop_requested(node):
             try:
                 executor.spin_once(timeout_sec=SPIN_TIMEOUT_S)
             except RuntimeError:

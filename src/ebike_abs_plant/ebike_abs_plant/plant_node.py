@@ -89,6 +89,7 @@ from ebike_abs_controller.node_params import (
     dataclass_specs,
     declare_parameters,
     refuse,
+    request_stop,
     run_node,
     stream_qos,
 )
@@ -727,16 +728,14 @@ class PlantNode(Node):
             f'{waiting_for}; exiting'
         )
         self._phase = Phase.FAILED
-        self.exit_code = EXIT_START_TIMEOUT
-        self.context.try_shutdown()
+        request_stop(self, EXIT_START_TIMEOUT)
 
     def _end_episode(self) -> None:
         self._watchdog_timer = self._drop_timer(self._watchdog_timer)
         self._phase = Phase.IDLE
         self._idle_since_s = time.monotonic()
         if self._settings.exit_on_finish:
-            self.exit_code = 0
-            self.context.try_shutdown()
+            request_stop(self, 0)
 
     def _fail(self) -> None:
         episode = self._episode
@@ -749,8 +748,7 @@ class PlantNode(Node):
         )
         self._phase = Phase.FAILED
         self._watchdog_timer = self._drop_timer(self._watchdog_timer)
-        self.exit_code = EXIT_LOCKSTEP_TIMEOUT
-        self.context.try_shutdown()
+        request_stop(self, EXIT_LOCKSTEP_TIMEOUT)
 
     def _drop_timer(self, timer: Timer | None) -> None:
         """Destroy ``timer`` if there is one; returns None for the attribute that held it."""

@@ -28,7 +28,12 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 
 from ebike_abs_controller.config import ConfigError
-from ebike_abs_controller.node_params import SPIN_TIMEOUT_S, make_executor, report_startup_error
+from ebike_abs_controller.node_params import (
+    SPIN_TIMEOUT_S,
+    make_executor,
+    report_startup_error,
+    stop_requested,
+)
 from ebike_abs_plant.plant_node import LOCKSTEP, PlantNode
 from ebike_abs_plant.valve_actuator_node import ValveActuatorNode
 from ebike_abs_plant.wheel_speed_sensor_node import WheelSpeedSensorNode
@@ -63,7 +68,7 @@ def main(args: list[str] | None = None) -> int:
     for node in nodes:
         executor.add_node(node)
     try:
-        while executor.context.ok():
+        while executor.context.ok() and not stop_requested(nodes[0]):
             executor.spin_once(timeout_sec=SPIN_TIMEOUT_S)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass

@@ -150,7 +150,9 @@ def solve_ivp_episode(runner: BatchRunner, scenario, controller) -> float:
         lever = lever_pressure_at(t, scenario.lever_pressure_bar, scenario.lever_rise_time_s)
 
         def rhs(_t, x, lever=lever, hold=hold, release=release):
-            bd.state_derivative(x, lever, hold, release, tyre, road, spacing, bike, derivative)
+            bd.state_derivative(
+                x, lever, hold, release, tyre, road, spacing, bike, derivative, 0.0, tyre
+            )
             return derivative.copy()
 
         previous = row.copy()

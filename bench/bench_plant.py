@@ -67,6 +67,7 @@ def stop_distances(surface: str, count: int, substeps: int, road_class: str = 'A
     tyres = segment_table([(surface, ())] * count, TYRES)
     params = BIKE.as_array()
     hold, release = np.ones(count, dtype=bool), np.zeros(count, dtype=bool)
+    no_rear_brake = np.zeros(count)
     active = np.ones(count, dtype=bool)
     distance = np.zeros(count)
     stop_mps = scenario.stop_speed_mps
@@ -76,7 +77,7 @@ def stop_distances(surface: str, count: int, substeps: int, road_class: str = 'A
         before = state[:, [bd.S_POSITION, bd.S_SPEED]].copy()
         bd.advance(
             state, outputs, active, lever, hold, release, tyres, roads, ROAD.spacing_m, params,
-            PERIOD_S, substeps,
+            PERIOD_S, substeps, no_rear_brake,
         )  # fmt: skip
         done = active & (state[:, bd.S_SPEED] <= stop_mps)
         fraction = (before[done, 1] - stop_mps) / (before[done, 1] - state[done, bd.S_SPEED])

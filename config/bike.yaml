@@ -38,3 +38,18 @@ brake:
   disc_effective_radius_m: 0.086    # R_m
   pad_friction: 0.4                 # mu
   pad_count: 2                      # N_pads
+# Rear brake (two-wheel model; issue 11, not in the thesis): a caliper driven directly by the rear
+# lever (no ABS valves on the rear, as Bosch's eBike ABS modulates the front only), so the rear
+# caliper pressure is the rear lever pressure of the scenario (rear_lever_pressure_bar, default
+# 0: no rear brake, every front-only number unchanged). Eq. 2.16 with the front's caliper and pads
+# and a smaller rear disc: e-bikes commonly run a 203 mm front and a 180 mm rear rotor, i.e. the
+# pad centre 75 mm from the axle instead of the front's 86 mm: 5.45 N m/bar (front 6.25 N m/bar).
+# Sensitivity: the rear pressure at which the rear wheel locks scales with 1 / (torque per bar).
+# The rear brake unloads its own wheel (F_zr = m g d / (L + h mu), 364 N at dry's peak mu 1.0
+# instead of the static 666 N), so the rear alone locks on dry at about 23 bar, and at far less
+# while the front brake unloads the rear too (README "Rear brake").
+rear_brake:
+  piston_radius_m: 0.034            # B_a, as the front caliper
+  disc_effective_radius_m: 0.075    # R_m of a 180 mm rear rotor
+  pad_friction: 0.4                 # mu, as the front pads
+  pad_count: 2                      # N_pads

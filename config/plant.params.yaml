@@ -1,7 +1,8 @@
 # ROS 2 parameters of the `plant` node:
 #   ros2 run ebike_abs_plant plant --ros-args --params-file plant.params.yaml
 # The scenario parameters (surface, road_class, seed, initial_speed_kmh, lever_pressure_bar,
-# lever_rise_time_s, stop_speed_kmh, max_duration_s, model: two_wheel | single_wheel, and
+# lever_rise_time_s, stop_speed_kmh, max_duration_s, model: two_wheel | single_wheel,
+# rear_lever_pressure_bar and rear_lever_rise_time_s (the rear brake, two_wheel only), and
 # mu_jumps, e.g. "2.0:ice,6.0:wet") default to config/simulation.yaml and the
 # physics comes from bike.yaml, tyres.yaml and road.yaml: set them here only to override those.
 /**:

@@ -3,6 +3,9 @@ control_period_s: 0.001             # controller / sensor / valve update period 
 initial_speed_kmh: 25.0             # bike speed when the lever is pulled
 lever_pressure_bar: 70.0            # rider's master pressure (thesis: 70 bar step)
 lever_rise_time_s: 0.0              # 0 = step, as in the thesis
+# rear lever (model two_wheel): pressure on the rear caliper, no ABS valves; 0 = no rear brake
+rear_lever_pressure_bar: 0.0
+rear_lever_rise_time_s: 0.0         # ramp time of the rear lever, 0 = step
 stop_speed_kmh: 8.0                 # the thesis stops its simulations below 8 km/h
 max_duration_s: 20.0                # an ice stop from 25 to 8 km/h takes ~12.3 s
 road_class: A                       # ISO 8608 class A (urban), as in the thesis; or flat

@@ -65,9 +65,24 @@ class SuspensionParams:
     relaxation_length_m: float = bounded(0.0, strict_min=True)
 
 
+def caliper_torque_per_bar(
+    piston_radius_m: float, disc_effective_radius_m: float, pad_friction: float, pad_count: int
+) -> float:
+    """Brake torque per bar of caliper pressure [N m/bar], eq. 2.16: 1e5 mu pi B_a^2 R_m N / 4."""
+    return (
+        1e5
+        * pad_friction
+        * math.pi
+        * piston_radius_m**2
+        * disc_effective_radius_m
+        * pad_count
+        / 4.0
+    )
+
+
 @dataclass(frozen=True)
 class BrakeParams:
-    """Hydraulic caliper and pads (eq. 2.16)."""
+    """Hydraulic caliper and pads of the front brake, behind the ABS valves (eq. 2.16)."""
 
     pressure_rate_barps: float = bounded(0.0, strict_min=True)
     piston_radius_m: float = bounded(0.0, strict_min=True)
@@ -77,15 +92,31 @@ class BrakeParams:
 
     @property
     def torque_per_bar_nm(self) -> float:
-        """Brake torque per bar of caliper pressure, eq. 2.16: 1e5 mu pi B_a^2 R_m N_pads / 4."""
-        return (
-            1e5
-            * self.pad_friction
-            * math.pi
-            * self.piston_radius_m**2
-            * self.disc_effective_radius_m
-            * self.pad_count
-            / 4.0
+        """Brake torque per bar of caliper pressure (eq. 2.16, :func:`caliper_torque_per_bar`)."""
+        return caliper_torque_per_bar(
+            self.piston_radius_m, self.disc_effective_radius_m, self.pad_friction, self.pad_count
+        )
+
+
+@dataclass(frozen=True)
+class RearBrakeParams:
+    """The rear caliper (two-wheel model): no ABS valves, its pressure is the rear lever's.
+
+    Eq. 2.16 with the rear disc; the rear lever pressure of the scenario
+    (``rear_lever_pressure_bar``) reaches the caliper directly, as on e-bikes whose ABS
+    modulates the front brake only.
+    """
+
+    piston_radius_m: float = bounded(0.0, strict_min=True)
+    disc_effective_radius_m: float = bounded(0.0, strict_min=True)
+    pad_friction: float = bounded(0.0, strict_min=True)
+    pad_count: int = bounded(1)
+
+    @property
+    def torque_per_bar_nm(self) -> float:
+        """Rear brake torque per bar of rear lever pressure (:func:`caliper_torque_per_bar`)."""
+        return caliper_torque_per_bar(
+            self.piston_radius_m, self.disc_effective_radius_m, self.pad_friction, self.pad_count
         )
 
 
@@ -141,7 +172,8 @@ P_PITCH_INERTIA = 19
 P_REAR_INERTIA = 20
 P_REAR_BEARING_TORQUE = 21
 P_TWO_WHEEL = 22  # 1.0: the two-wheel pitch model (issue 11), 0.0: the thesis's single wheel
-BIKE_PARAM_COUNT = 23
+P_REAR_TORQUE_PER_BAR = 23  # rear brake torque per bar of rear lever pressure (two-wheel model)
+BIKE_PARAM_COUNT = 24
 
 
 @dataclass(frozen=True)
@@ -151,6 +183,7 @@ class BikeParams:
     vehicle: VehicleParams
     suspension: SuspensionParams
     brake: BrakeParams
+    rear_brake: RearBrakeParams
 
     @property
     def static_front_load_n(self) -> float:
@@ -209,6 +242,7 @@ class BikeParams:
         values[P_REAR_INERTIA] = v.rear_wheel_inertia_kgm2
         values[P_REAR_BEARING_TORQUE] = v.rear_bearing_torque_nm
         values[P_TWO_WHEEL] = 1.0 if two_wheel else 0.0
+        values[P_REAR_TORQUE_PER_BAR] = self.rear_brake.torque_per_bar_nm
         return values
 
 

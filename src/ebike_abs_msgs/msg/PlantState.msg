@@ -39,3 +39,9 @@ float64 pitch_rate_radps
 float64 rear_lift_m                   # height of the rear contact above the road (0: on the ground)
 bool pitched_over                     # the centre of mass passed over the front contact
 float64 peak_friction                 # peak friction coefficient of the surface under the front tyre
+
+# rear brake (model two_wheel; appended, older bags lack these fields)
+float64 rear_brake_pressure_bar       # rear lever = rear caliper pressure (no ABS valves on the rear); 0: no rear brake
+float64 rear_relaxed_slip             # kappa_r of the rear tyre (0 while the rear wheel rolls unbraked)
+float64 rear_kinematic_slip           # (omega_r R_r - v_x) / v_x
+float64 rear_longitudinal_force_n     # rear tyre F_x, negative when braking

@@ -3,7 +3,8 @@
 State (eq. 2.1), one row per episode, columns ``S_*``::
 
     x, v_x, omega, z_s, z_u, v_s, v_u, kappa (relaxed slip), P_caliper, wheel angle,
-    rear wheel speed, rear wheel angle, pitch angle, pitch rate
+    rear wheel speed, rear wheel angle, pitch angle, pitch rate, rear relaxed slip,
+    rear caliper pressure
 
 The wheel angle (the integral of omega) is not one of the thesis's 9 states; it is carried along
 because a tone-wheel sensor sees the wheel's angle, not its speed. Two models (``P_TWO_WHEEL`` of
@@ -38,6 +39,26 @@ the parameter vector, ``Scenario.model``):
     pitched over (:func:`pitched_over`) and is not advanced further. A bike that comes to rest
     with its rear in the air keeps rotating about the (now fixed) front contact,
     ``(I_G + m (d^2 + h^2)) theta'' = -m g c2``, until the rear lands or it pitches over.
+
+    **Rear brake** (optional): the rear lever pressure ``P_r`` (an input like the front lever;
+    0 by default) acts on the rear caliper directly, no valves: ``T_r = c_Tr P_r`` (eq. 2.16
+    with the rear disc, ``P_REAR_TORQUE_PER_BAR``). A braked rear wheel turns by its own eq. 2.4,
+    ``J_r omega_r' = -b_r omega_r - F_xr R_r - (M_b + T_r) tanh(omega_r / omega_s)``, with the
+    rear tyre force ``F_xr = F_zr mu(kappa_r)`` of the same Magic Formula (the surface under the
+    rear contact, L behind the front one) on the rear's relaxed slip kappa_r (eq. 2.10-2.11).
+    The rear load comes from the moment balance about the front contact, in which F_xr (at road
+    level) has no arm: ``F_zr L = m g d + h (F_x + F_xr)``, i.e. with ``F_xr = mu_r F_zr``::
+
+        F_zr = (m g d + h F_x) / (L - h mu_r)
+
+    and the bike decelerates by ``(F_x + F_xr) / m`` (eq. 2.3 with both tyres), whose load
+    transfer eq. 2.8 puts on the front suspension. The rear still lifts exactly when
+    ``m g d + h F_x < 0`` (F_zr, hence F_xr, reaches 0 there), so the pitch model is unchanged;
+    a lifted rear wheel has no tyre force and a braked one stops within milliseconds
+    (``T_r / J_r``; its relaxed slip, a property of the contact patch, is kept while lifted and
+    relaxes again once the rear lands). Unbraked (``P_r = 0``) the rear wheel on the ground rolls with the bike
+    without slip, as before, so every front-only number is unchanged (its slip under the
+    bearing drag alone, ``M_b / (R_r F_zr)`` ~ 1e-4, is neglected).
 
 Sign convention (the thesis mixes signs; this is the one used throughout the project):
 
@@ -91,6 +112,7 @@ from ebike_abs_controller.bike_parameters import (
     P_REAR_BEARING_TORQUE,
     P_REAR_INERTIA,
     P_REAR_RADIUS,
+    P_REAR_TORQUE_PER_BAR,
     P_RELAXATION,
     P_ROLLING_TORQUE,
     P_SMOOTHING,
@@ -124,7 +146,9 @@ S_REAR_WHEEL_SPEED = 10
 S_REAR_WHEEL_ANGLE = 11
 S_PITCH = 12  # forward pitch about the front contact (rear up), rad
 S_PITCH_RATE = 13
-STATE_COUNT = 14
+S_REAR_RELAXED_SLIP = 14  # kappa_r of the rear tyre (two-wheel model; 0 while rolling unbraked)
+S_REAR_PRESSURE = 15  # rear caliper pressure = rear lever pressure (no valves), bar
+STATE_COUNT = 16
 
 # derived-output columns
 O_KINEMATIC_SLIP = 0
@@ -137,9 +161,13 @@ O_ACCELERATION = 6
 O_REAR_FZ = 7
 O_PEAK_FRICTION = 8
 O_REAR_LIFT = 9
-OUTPUT_COUNT = 10
+O_REAR_FX = 10  # rear tyre longitudinal force, negative when braking
+O_REAR_KINEMATIC_SLIP = 11  # (omega_r R_r - v_x) / v_x
+O_REAR_TORQUE = 12  # rear brake torque
+OUTPUT_COUNT = 13
 
 SPEED_FLOOR_MPS = 0.1  # denominators of slip and tau never go below this
+REAR_LOAD_DENOMINATOR_FLOOR = 0.1  # of L: floor of L - h mu_r in the rear load (module docstring)
 
 
 def initial_state(
@@ -187,8 +215,12 @@ def pitched_over(state_row, params) -> bool:
 
 
 @njit
-def _pitch_balance(state_row, fx, params):
-    """Two-wheel model: (a_P, dF_z, theta'') for front tyre force ``fx`` (module docstring)."""
+def _pitch_balance(state_row, fx, rear_friction, params):
+    """Two-wheel model: (a_P, dF_z, theta'', F_zr) (module docstring; F_zr 0 when lifted).
+
+    ``fx`` is the front tyre force, ``rear_friction`` the rear tyre's F_xr / F_zr (0 for a rear
+    wheel rolling unbraked).
+    """
     mass = params[P_MASS]
     weight = mass * params[P_GRAVITY]
     height = params[P_COG_HEIGHT]
@@ -200,21 +232,28 @@ def _pitch_balance(state_row, fx, params):
     if state_row[S_SPEED] <= 0.0:
         # at rest: the front contact holds (static friction), gravity alone acts about it
         if not rear_lifted(state_row):
-            return 0.0, 0.0, 0.0
+            return 0.0, 0.0, 0.0, 0.0
         pivot_inertia = params[P_PITCH_INERTIA] + mass * (rear_distance**2 + height**2)
         pitch_accel = -weight * behind / pivot_inertia
         transfer = weight - params[P_STATIC_LOAD] + mass * (behind * pitch_accel - up * rate * rate)
-        return 0.0, transfer, pitch_accel
+        return 0.0, transfer, pitch_accel, 0.0
     pitch_accel = (-weight * behind - up * fx + mass * up * behind * rate * rate) / (
         params[P_PITCH_INERTIA] + mass * behind * behind
     )
     if not rear_lifted(state_row) and pitch_accel <= 0.0:
-        # both wheels on the ground: eq. 2.3 and eq. 2.8
-        accel = fx / mass
-        return accel, height * mass * (-accel) / params[P_WHEELBASE], 0.0
+        # both wheels on the ground: eq. 2.3 and eq. 2.8 with both tyre forces; the rear load
+        # F_zr = (m g d + h F_x) / (L - h mu_r) (a driving rear tyre, mu_r > 0, is floored so that
+        # the denominator stays positive)
+        wheelbase = params[P_WHEELBASE]
+        denominator = max(
+            wheelbase - height * rear_friction, REAR_LOAD_DENOMINATOR_FLOOR * wheelbase
+        )
+        rear_load = (weight * rear_distance + height * fx) / denominator
+        accel = (fx + rear_friction * rear_load) / mass
+        return accel, height * mass * (-accel) / wheelbase, 0.0, rear_load
     accel = fx / mass - up * pitch_accel - behind * rate * rate
     transfer = weight - params[P_STATIC_LOAD] + mass * (behind * pitch_accel - up * rate * rate)
-    return accel, transfer, pitch_accel
+    return accel, transfer, pitch_accel, 0.0
 
 
 @njit
@@ -236,6 +275,8 @@ def state_derivative(
     road_spacing_m,
     params,
     derivative,
+    rear_lever_bar,
+    rear_tyre,
 ):
     """Right-hand side ``dxi/dt = f(xi, u)`` of eq. 2.1-2.11 for one episode.
 
@@ -246,12 +287,16 @@ def state_derivative(
     tyre : (4,) Magic Formula coefficients; road_profile : (M,) heights every road_spacing_m
     params : (BIKE_PARAM_COUNT,)
     derivative : (STATE_COUNT,) filled with d(state)/dt
+    rear_lever_bar : input u, the rear lever (= rear caliper) pressure (two-wheel model)
+    rear_tyre : (4,) Magic Formula coefficients under the rear contact
 
     Returns
     -------
-    (F_x, F_z, load transfer, road height, stiffness) where ``stiffness`` >= 0 is
-    -d(omega_dot)/d(omega) of the stiff wheel terms (brake-torque smoothing, axle damping and the
-    tyre-force slope; the tyre term enters the integrator weighted by the relaxation).
+    (F_x, F_z, load transfer, road height, stiffness, F_xr, rear stiffness) where
+    ``stiffness`` >= 0 is -d(omega_dot)/d(omega) of the stiff wheel terms (brake-torque
+    smoothing, axle damping and the tyre-force slope; the tyre term enters the integrator
+    weighted by the relaxation), ``F_xr`` the rear tyre force and ``rear stiffness`` the same
+    for the rear wheel (rear brake-torque smoothing and rear tyre slope; 0 unbraked).
     """
     speed = state_row[S_SPEED]
     omega = state_row[S_WHEEL_SPEED]
@@ -264,8 +309,15 @@ def state_derivative(
     load_transfer = params[P_COG_HEIGHT] * params[P_MASS] * (-accel) / params[P_WHEELBASE]
     two_wheel = params[P_TWO_WHEEL] > 0.5
     pitch_accel = 0.0
+    rear_friction = 0.0
+    rear_load = 0.0
+    rear_relaxed = state_row[S_REAR_RELAXED_SLIP]
     if two_wheel and (speed > 0.0 or rear_lifted(state_row)):
-        accel, load_transfer, pitch_accel = _pitch_balance(state_row, fx, params)
+        rear_friction = friction_coefficient(rear_relaxed, rear_tyre)
+        accel, load_transfer, pitch_accel, rear_load = _pitch_balance(
+            state_row, fx, rear_friction, params
+        )
+    rear_fx = rear_friction * rear_load
     radius = params[P_RADIUS]
     inertia = params[P_INERTIA]
 
@@ -300,11 +352,36 @@ def state_derivative(
     derivative[S_REAR_WHEEL_ANGLE] = speed / params[P_REAR_RADIUS]
     derivative[S_PITCH] = state_row[S_PITCH_RATE]
     derivative[S_PITCH_RATE] = pitch_accel
+    derivative[S_REAR_RELAXED_SLIP] = 0.0
+    derivative[S_REAR_PRESSURE] = 0.0  # follows the rear lever, an input (no valves)
+    rear_stiffness = 0.0
     if two_wheel:
         rear_omega = state_row[S_REAR_WHEEL_SPEED]
+        rear_radius = params[P_REAR_RADIUS]
         derivative[S_REAR_WHEEL_ANGLE] = rear_omega
-        if rear_lifted(state_row):
-            derivative[S_REAR_WHEEL_SPEED] = _free_rear_wheel_accel(rear_omega, params)
+        rear_torque = params[P_REAR_TORQUE_PER_BAR] * rear_lever_bar
+        if rear_lifted(state_row) or rear_lever_bar > 0.0:
+            derivative[S_REAR_WHEEL_SPEED] = rear_wheel_accel(
+                rear_omega, rear_fx, rear_torque, params
+            )
+        if not rear_lifted(state_row) and rear_lever_bar > 0.0:
+            rear_target = kinematic_slip(rear_omega, speed, rear_radius)
+            derivative[S_REAR_RELAXED_SLIP] = (
+                (rear_target - rear_relaxed) * speed / params[P_RELAXATION]
+            )
+        if rear_lever_bar > 0.0:
+            rear_smoothing = math.tanh(rear_omega / params[P_SMOOTHING])
+            rear_slope = (
+                max(friction_slope(rear_relaxed, rear_tyre), 0.0)
+                * rear_load
+                * rear_radius
+                * rear_radius
+                / slip_speed
+            )
+            rear_stiffness = (
+                rear_torque * (1.0 - rear_smoothing * rear_smoothing) / params[P_SMOOTHING]
+                + rear_slope
+            ) / params[P_REAR_INERTIA]
 
     tyre_slope = max(friction_slope(relaxed, tyre), 0.0) * fz * radius * radius / slip_speed
     stiffness = (
@@ -312,13 +389,18 @@ def state_derivative(
         + torque * (1.0 - smoothing * smoothing) / params[P_SMOOTHING]
         + tyre_slope
     ) / inertia
-    return fx, fz, load_transfer, road, stiffness
+    return fx, fz, load_transfer, road, stiffness, rear_fx, rear_stiffness
 
 
 @njit
-def _free_rear_wheel_accel(rear_omega, params):
-    """Spin-down of a lifted, unbraked rear wheel: axle damping and bearing drag only."""
-    drag = params[P_AXLE_DAMPING] * rear_omega + params[P_REAR_BEARING_TORQUE] * math.tanh(
+def rear_wheel_accel(rear_omega, rear_fx, rear_torque_nm, params):
+    """omega_r' of the rear wheel's eq. 2.4 (module docstring), lifted or braked.
+
+    ``J_r omega_r' = -b_r omega_r - F_xr R_r - (M_b + T_r) tanh(omega_r / omega_s)``: axle
+    damping, the rear tyre force (0 when lifted), bearing drag and the rear brake torque.
+    """
+    drag = params[P_AXLE_DAMPING] * rear_omega + rear_fx * params[P_REAR_RADIUS]
+    drag += (params[P_REAR_BEARING_TORQUE] + rear_torque_nm) * math.tanh(
         rear_omega / params[P_SMOOTHING]
     )
     return -drag / params[P_REAR_INERTIA]
@@ -326,19 +408,41 @@ def _free_rear_wheel_accel(rear_omega, params):
 
 @njit
 def _substep(
-    state_row, lever_bar, hold_open, release_open, segments, road_profile, spacing, p, h, derivative
+    state_row,
+    lever_bar,
+    hold_open,
+    release_open,
+    segments,
+    road_profile,
+    spacing,
+    p,
+    h,
+    derivative,
+    rear_lever_bar,
 ):
     """Advance one episode by one integration step ``h`` (see the module docstring).
 
-    The tyre coefficients are those of the surface segment under the front contact at the start
-    of the step (:mod:`ebike_abs_plant.road_surface`).
+    The tyre coefficients are those of the surface segments under the front contact and under
+    the rear contact (L behind it) at the start of the step (:mod:`ebike_abs_plant.road_surface`).
     """
     tyre = segments[segment_index(segments, state_row[S_POSITION])].tyre
+    rear_tyre = segments[segment_index(segments, state_row[S_POSITION] - p[P_WHEELBASE])].tyre
+    state_row[S_REAR_PRESSURE] = rear_lever_bar  # the rear caliper follows its lever directly
     speed = state_row[S_SPEED]
     omega = state_row[S_WHEEL_SPEED]
     relaxed = state_row[S_RELAXED_SLIP]
-    _, _, _, _, stiffness = state_derivative(
-        state_row, lever_bar, hold_open, release_open, tyre, road_profile, spacing, p, derivative
+    _, _, _, _, stiffness, rear_fx, rear_stiffness = state_derivative(
+        state_row,
+        lever_bar,
+        hold_open,
+        release_open,
+        tyre,
+        road_profile,
+        spacing,
+        p,
+        derivative,
+        rear_lever_bar,
+        rear_tyre,
     )
     # wheel: linearly implicit Euler; the tyre part of the stiffness acts through the relaxed
     # slip, of which a fraction 1 - exp(-h v / L_rel) follows omega within the step
@@ -384,10 +488,31 @@ def _substep(
     state_row[S_PITCH] = pitch
     state_row[S_PITCH_RATE] = rate
     rear_omega = state_row[S_REAR_WHEEL_SPEED]
-    if pitch > 0.0:
-        new_rear_omega = rear_omega + h * _free_rear_wheel_accel(rear_omega, p)
+    if pitch > 0.0 or rear_lever_bar > 0.0:
+        # lifted or braked: the rear wheel's own eq. 2.4, linearly implicit Euler on its stiff
+        # terms (rear brake-torque smoothing, rear tyre slope through the relaxation) as the
+        # front's; lifted and unbraked none is stiff (explicit Euler)
+        rear_relaxed = state_row[S_REAR_RELAXED_SLIP]
+        rear_accel = rear_wheel_accel(
+            rear_omega, rear_fx, p[P_REAR_TORQUE_PER_BAR] * rear_lever_bar, p
+        )
+        rear_brake_stiffness = (
+            p[P_REAR_TORQUE_PER_BAR]
+            * rear_lever_bar
+            * (1.0 - math.tanh(rear_omega / p[P_SMOOTHING]) ** 2)
+            / p[P_SMOOTHING]
+        ) / p[P_REAR_INERTIA]
+        rear_effective = (
+            rear_brake_stiffness + (rear_stiffness - rear_brake_stiffness) * relax_fraction
+        )
+        new_rear_omega = rear_omega + h * rear_accel / (1.0 + h * rear_effective)
+        if pitch <= 0.0:
+            # the relaxed slip is the contact patch's: it relaxes on the road, not in the air
+            rear_target = kinematic_slip(new_rear_omega, new_speed, p[P_REAR_RADIUS])
+            state_row[S_REAR_RELAXED_SLIP] = rear_target + (rear_relaxed - rear_target) * decay
     else:
-        new_rear_omega = new_speed / p[P_REAR_RADIUS]  # on the ground: rolls with the bike
+        new_rear_omega = new_speed / p[P_REAR_RADIUS]  # on the ground, unbraked: rolls
+        state_row[S_REAR_RELAXED_SLIP] = 0.0
     state_row[S_REAR_WHEEL_ANGLE] += 0.5 * h * (rear_omega + new_rear_omega)
     state_row[S_REAR_WHEEL_SPEED] = new_rear_omega
 
@@ -401,8 +526,19 @@ def update_outputs(i, state, outputs, surfaces, road_profiles, road_spacing_m, p
     derivative = np.empty(STATE_COUNT)
     row = state[i]
     segment = surfaces[i][segment_index(surfaces[i], row[S_POSITION])]
-    fx, fz, load_transfer, road, _ = state_derivative(
-        row, 0.0, False, False, segment.tyre, road_profiles[i], road_spacing_m, params, derivative
+    rear_segment = surfaces[i][segment_index(surfaces[i], row[S_POSITION] - params[P_WHEELBASE])]
+    fx, fz, load_transfer, road, _, rear_fx, _ = state_derivative(
+        row,
+        0.0,
+        False,
+        False,
+        segment.tyre,
+        road_profiles[i],
+        road_spacing_m,
+        params,
+        derivative,
+        row[S_REAR_PRESSURE],
+        rear_segment.tyre,
     )
     outputs[i, O_KINEMATIC_SLIP] = kinematic_slip(
         row[S_WHEEL_SPEED], row[S_SPEED], params[P_RADIUS]
@@ -417,6 +553,11 @@ def update_outputs(i, state, outputs, surfaces, road_profiles, road_spacing_m, p
     outputs[i, O_REAR_FZ] = 0.0 if rear_lifted(row) else max(0.0, rear_load)
     outputs[i, O_PEAK_FRICTION] = segment.peak_friction
     outputs[i, O_REAR_LIFT] = params[P_WHEELBASE] * math.sin(row[S_PITCH])
+    outputs[i, O_REAR_FX] = rear_fx
+    outputs[i, O_REAR_KINEMATIC_SLIP] = kinematic_slip(
+        row[S_REAR_WHEEL_SPEED], row[S_SPEED], params[P_REAR_RADIUS]
+    )
+    outputs[i, O_REAR_TORQUE] = params[P_REAR_TORQUE_PER_BAR] * row[S_REAR_PRESSURE]
 
 
 @njit
@@ -433,13 +574,15 @@ def advance_episode(
     params,
     period_s,
     substeps,
+    rear_lever_bar=0.0,
 ):
     """Advance episode ``i`` over one control period of ``substeps`` equal steps.
 
-    The inputs (lever pressure, valve states) are held over the period, as the lock-step graph
-    and the batch runner both do. A bike at rest with both wheels down, or pitched over, stays
-    so; one that came to rest with its rear wheel in the air goes on pitching about the front
-    contact until the rear lands or it pitches over.
+    The inputs (lever pressure, valve states, rear lever pressure: default 0, no rear brake)
+    are held over the period, as the lock-step graph and the batch runner both do. A bike at
+    rest with both wheels down, or pitched over, stays so; one that came to rest with its rear
+    wheel in the air goes on pitching about the front contact until the rear lands or it pitches
+    over.
     """
     row = state[i]
     if (row[S_SPEED] > 0.0 or rear_lifted(row)) and not pitched_over(row, params):
@@ -457,6 +600,7 @@ def advance_episode(
                 params,
                 h,
                 derivative,
+                rear_lever_bar,
             )
             if (row[S_SPEED] <= 0.0 and not rear_lifted(row)) or pitched_over(row, params):
                 break
@@ -477,6 +621,7 @@ def advance(
     params,
     period_s,
     substeps,
+    rear_lever_bar,
 ):
     """Advance every active episode over one control period.
 
@@ -490,6 +635,7 @@ def advance(
     road_profiles : (N, M) road heights [m] every ``spacing`` metres
     params : (BIKE_PARAM_COUNT,) from :meth:`BikeParams.as_array`
     period_s : control period; substeps : integration steps per period
+    rear_lever_bar : (N,) rear lever (= rear caliper) pressure [bar], two-wheel model
     """
     for i in range(state.shape[0]):
         if active[i]:
@@ -506,4 +652,5 @@ def advance(
                 params,
                 period_s,
                 substeps,
+                rear_lever_bar[i],
             )

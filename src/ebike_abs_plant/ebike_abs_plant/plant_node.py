@@ -135,6 +135,9 @@ SCENARIO_DESCRIPTIONS = {
     'max_duration_s': 'the episode ends at this simulated time, s (> 0)',
     'model': 'plant model: two_wheel (rear wheel, rear lift-off, pitch about the front contact, '
     "pitch-over ends the episode) or single_wheel (the thesis's front-wheel model)",
+    'rear_lever_pressure_bar': "rider's rear lever pressure target, bar, on the rear caliper "
+    'directly (no ABS valves on the rear; model two_wheel only); 0 = no rear brake',
+    'rear_lever_rise_time_s': 'rear lever pressure ramp time from 0 to the target, s (0 = step)',
 }
 MU_JUMPS = 'mu_jumps'
 MU_JUMPS_DESCRIPTION = (
@@ -251,6 +254,7 @@ class PlantEpisode:
         Parameters from ``config/``.
     lever_target_bar : float
         Lever pressure target (the scenario's, or the last one received on the lever topic).
+        The rear lever follows the scenario's ``rear_lever_pressure_bar`` ramp.
     """
 
     def __init__(self, scenario: Scenario, models: PlantModels, lever_target_bar: float) -> None:
@@ -300,6 +304,15 @@ class PlantEpisode:
         )
 
     @property
+    def rear_lever_pressure_bar(self) -> float:
+        """Rear lever pressure at the current state's time (two-wheel model; 0: no rear brake)."""
+        return lever_pressure_at(
+            self.time_s,
+            self.scenario.rear_lever_pressure_bar,
+            self.scenario.rear_lever_rise_time_s,
+        )
+
+    @property
     def stopped(self) -> bool:
         """The speed is at or below the scenario's stop speed."""
         return bool(self.state[0, bd.S_SPEED] <= self.scenario.stop_speed_mps)
@@ -325,7 +338,8 @@ class PlantEpisode:
         Parameters
         ----------
         hold_valve_open, release_valve_open : bool
-            Valve states held over the period (section 2.5); the lever pressure is that at t_k.
+            Valve states held over the period (section 2.5); the lever pressures (front and
+            rear) are those at t_k.
         """
         bd.advance_episode(
             0,
@@ -340,6 +354,7 @@ class PlantEpisode:
             self._params,
             self.period_s,
             self.substeps,
+            self.rear_lever_pressure_bar,
         )
         self.hold_valve_open = hold_valve_open
         self.release_valve_open = release_valve_open
@@ -387,6 +402,10 @@ class PlantEpisode:
             rear_lift_m=float(outputs[bd.O_REAR_LIFT]),
             pitched_over=self.pitched_over,
             peak_friction=float(outputs[bd.O_PEAK_FRICTION]),
+            rear_brake_pressure_bar=float(state[bd.S_REAR_PRESSURE]),
+            rear_relaxed_slip=float(state[bd.S_REAR_RELAXED_SLIP]),
+            rear_kinematic_slip=float(outputs[bd.O_REAR_KINEMATIC_SLIP]),
+            rear_longitudinal_force_n=float(outputs[bd.O_REAR_FX]),
         )
 
 
@@ -605,7 +624,14 @@ class PlantNode(Node):
             + ', road '
             f'{scenario.road_class}, seed {scenario.seed}, {scenario.initial_speed_kmh} -> '
             f'{scenario.stop_speed_kmh} km/h, lever {self._lever_target_bar} bar '
-            f'(rise {scenario.lever_rise_time_s} s), max {scenario.max_duration_s} s, '
+            f'(rise {scenario.lever_rise_time_s} s), '
+            + (
+                f'rear lever {scenario.rear_lever_pressure_bar} bar '
+                f'(rise {scenario.rear_lever_rise_time_s} s), '
+                if scenario.rear_lever_pressure_bar > 0.0
+                else ''
+            )
+            + f'max {scenario.max_duration_s} s, '
             f'{self._episode.substeps} substeps per {self._episode.period_s} s'
         )
         if settings.mode == LOCKSTEP:

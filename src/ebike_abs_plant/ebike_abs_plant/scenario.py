@@ -8,6 +8,9 @@ along the road: ``((x_m, surface), ...)``, the surface from each x on
 (:mod:`ebike_abs_plant.road_surface`; x increasing, > 0). ``model`` is the plant model:
 ``two_wheel`` (rear wheel and pitch, issue 11; the default of ``config/simulation.yaml``) or
 ``single_wheel`` (the thesis's front wheel, reproducing it and round 1 exactly).
+``rear_lever_pressure_bar`` is the rider's rear lever (two-wheel model only): the same ramp over
+``rear_lever_rise_time_s``, acting on the rear caliper directly (no ABS valves on the rear);
+0, the default, is no rear brake.
 
 For the robust tuner's scenario distribution (batch runner only; the plant node always runs
 the defaults): ``mass_scale`` scales the bike + rider mass (total and sprung mass and the pitch
@@ -64,11 +67,18 @@ class Scenario:
     sensor_seed: int = field(default=-1, metadata=_range(-1, None))
     front_wheel_phase_rad: float = field(default=0.0, metadata=_range(0.0, 2.0 * math.pi))
     rear_wheel_phase_rad: float = field(default=0.0, metadata=_range(0.0, 2.0 * math.pi))
+    rear_lever_pressure_bar: float = field(default=0.0, metadata=_range(0.0, 300.0))
+    rear_lever_rise_time_s: float = field(default=0.0, metadata=_range(0.0, 10.0))
 
     def __post_init__(self) -> None:
         check_ranges(self)
         if self.model not in MODELS:
             raise ConfigError(f'unknown plant model {self.model!r}; known: {list(MODELS)}')
+        if self.rear_lever_pressure_bar > 0.0 and self.model != 'two_wheel':
+            raise ConfigError(
+                f'rear_lever_pressure_bar {self.rear_lever_pressure_bar}: the rear brake needs '
+                f"model two_wheel ({self.model!r} is the thesis's front wheel alone)"
+            )
         # a frozen dataclass: normalise YAML lists / "x:surface" strings once, here
         object.__setattr__(self, 'mu_jumps', check_mu_jumps(self.mu_jumps))
         if self.surface not in SURFACES:

@@ -9,8 +9,8 @@ node graph does in lock-step:
    controller a rear record with ``present`` False);
 2. the controller turns the sample into a valve command (:func:`controller.controller_step`);
 3. the valve actuator updates the valve states at t_k (:func:`valve_timing.update_valves`);
-4. the plant advances from t_k to t_k+1 with those valve states and the lever pressure at t_k
-   (:func:`bike_dynamics.advance_episode`).
+4. the plant advances from t_k to t_k+1 with those valve states and the lever pressures (front
+   and, two-wheel, rear) at t_k (:func:`bike_dynamics.advance_episode`).
 
 The whole loop is one numba kernel whose outer loop over episodes runs on all cores
 (``prange``); each episode runs to its end independently. Episodes end at the stop speed (the
@@ -95,7 +95,8 @@ K_MAX_PITCH_DEG = 13
 K_MAX_REAR_LIFT_M = 14
 K_REAR_LIFT_TIME_S = 15
 K_LOCKED_TIME_S = 16
-KPI_COUNT = 17
+K_REAR_LOCKED_TIME_S = 17
+KPI_COUNT = 18
 
 # trace channels (record=True)
 TRACE_CHANNELS = (
@@ -119,6 +120,9 @@ TRACE_CHANNELS = (
     'rear_normal_force_n',
     'pitch_angle_rad',
     'rear_lift_m',
+    'rear_brake_pressure_bar',
+    'rear_relaxed_slip',
+    'rear_longitudinal_force_n',
 )
 TRACE_COUNT = len(TRACE_CHANNELS)
 
@@ -201,7 +205,9 @@ class BatchResult:
         ``stop_time_s`` is None when the stop speed was not reached. ``pitch_over``: the centre of
         mass passed over the front contact (the episode ended there, ``end_time_s``);
         ``max_pitch_deg``, ``max_rear_lift_m``: the largest forward pitch and rear contact height;
-        ``rear_lift_time_s``: how long the rear wheel was off the ground (all 0 single-wheel).
+        ``rear_lift_time_s``: how long the rear wheel was off the ground (all 0 single-wheel);
+        ``rear_locked_time_s``: how long the braked rear wheel's relaxed slip was below LOCK_SLIP
+        (0 without a rear brake).
         """
         row = self.kpis[i]
         return {
@@ -222,6 +228,7 @@ class BatchResult:
             'max_pitch_deg': float(row[K_MAX_PITCH_DEG]),
             'max_rear_lift_m': float(row[K_MAX_REAR_LIFT_M]),
             'rear_lift_time_s': float(row[K_REAR_LIFT_TIME_S]),
+            'rear_locked_time_s': float(row[K_REAR_LOCKED_TIME_S]),
         }
 
     def trace(self, i: int) -> dict[str, np.ndarray]:
@@ -370,7 +377,14 @@ class BatchRunner:
         )
         scenario_values = np.array(
             [
-                [s.lever_pressure_bar, s.lever_rise_time_s, s.stop_speed_mps, window_s]
+                [
+                    s.lever_pressure_bar,
+                    s.lever_rise_time_s,
+                    s.stop_speed_mps,
+                    window_s,
+                    s.rear_lever_pressure_bar,
+                    s.rear_lever_rise_time_s,
+                ]
                 for s in scenarios
             ]
         )
@@ -518,6 +532,8 @@ def _run_episode(
     lever_target = scenario_values[i, 0]
     lever_rise = scenario_values[i, 1]
     stop_speed = scenario_values[i, 2]
+    rear_lever_target = scenario_values[i, 4]
+    rear_lever_rise = scenario_values[i, 5]
     initial_speed = state[i, bd.S_SPEED]
     row = state[i]
     min_slip = row[bd.S_RELAXED_SLIP]
@@ -537,6 +553,7 @@ def _run_episode(
     max_pitch = 0.0
     max_lift = 0.0
     lift_time = 0.0
+    rear_locked_time = 0.0
     for k in range(max_steps[i]):
         time_s = k * period
         rear_measured = np.nan
@@ -576,6 +593,7 @@ def _run_episode(
         )
         hold_open, release_open = update_valves(i, valve_state, command, time_s, valve_params)
         lever = lever_pressure_at(time_s, lever_target, lever_rise)
+        rear_lever = lever_pressure_at(time_s, rear_lever_target, rear_lever_rise)
         if command == COMMAND_RELEASE and previous_command != COMMAND_RELEASE:
             releases += 1
         previous_command = command
@@ -609,6 +627,7 @@ def _run_episode(
             bike_params[i],
             period,
             substeps[i],
+            rear_lever,
         )
         end_time = (k + 1) * period
         slip = row[bd.S_RELAXED_SLIP]
@@ -618,6 +637,8 @@ def _run_episode(
             near_lock_time += period
         if slip < LOCK_SLIP:
             locked_time += period
+        if row[bd.S_REAR_RELAXED_SLIP] < LOCK_SLIP:
+            rear_locked_time += period
         max_pitch = max(max_pitch, row[bd.S_PITCH])
         max_lift = max(max_lift, outputs[i, bd.O_REAR_LIFT])
         if bd.rear_lifted(row):
@@ -680,6 +701,7 @@ def _run_episode(
     kpis[i, K_MAX_PITCH_DEG] = math.degrees(max_pitch)
     kpis[i, K_MAX_REAR_LIFT_M] = max_lift
     kpis[i, K_REAR_LIFT_TIME_S] = lift_time
+    kpis[i, K_REAR_LOCKED_TIME_S] = rear_locked_time
 
 
 @njit
@@ -731,3 +753,6 @@ def _record(
     trace[17] = output_row[bd.O_REAR_FZ]
     trace[18] = row[bd.S_PITCH]
     trace[19] = output_row[bd.O_REAR_LIFT]
+    trace[20] = row[bd.S_REAR_PRESSURE]
+    trace[21] = row[bd.S_REAR_RELAXED_SLIP]
+    trace[22] = output_row[bd.O_REAR_FX]

@@ -452,6 +452,8 @@ def episode_launches(
             'initial_speed_kmh': float(scenario.initial_speed_kmh),
             'lever_pressure_bar': float(scenario.lever_pressure_bar),
             'lever_rise_time_s': float(scenario.lever_rise_time_s),
+            'rear_lever_pressure_bar': float(scenario.rear_lever_pressure_bar),
+            'rear_lever_rise_time_s': float(scenario.rear_lever_rise_time_s),
             'stop_speed_kmh': float(scenario.stop_speed_kmh),
             'max_duration_s': float(scenario.max_duration_s),
             'model': scenario.model,

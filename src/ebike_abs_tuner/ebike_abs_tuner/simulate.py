@@ -8,6 +8,7 @@ Examples::
     simulate --surface wet --mode thesis --sensor ideal --gains wet   # thesis/ideal: round 1
     simulate --surface ice --abs on --controller oracle --road flat
     simulate --surface wet --mode thesis --gains wet --k1 16.38 --k2 0.001 --window-s 0.85
+    simulate --surface dry --rear-brake-bar 30 --rear-brake-rise-s 0.2   # with the rear brake
 
 Defaults are the realistic setting: tone-wheel sensors on both wheels (``--sensor``), the bike
 controller (``--mode bike``) that is not told the surface (``--gains auto``: the gains follow its
@@ -77,6 +78,25 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--k3', type=float, default=None, help='R3 threshold k3 [m/s^2]')
     parser.add_argument('--initial-speed-kmh', type=float, default=None)
     parser.add_argument('--lever-pressure-bar', type=float, default=None)
+    parser.add_argument(
+        '--lever-rise-time-s',
+        type=float,
+        default=None,
+        help='front lever ramp time from 0 to its pressure [s] (default 0: a step)',
+    )
+    parser.add_argument(
+        '--rear-brake-bar',
+        type=float,
+        default=None,
+        help='rear lever pressure [bar] on the rear caliper, no ABS valves on the rear (model '
+        'two_wheel; default 0: no rear brake)',
+    )
+    parser.add_argument(
+        '--rear-brake-rise-s',
+        type=float,
+        default=None,
+        help='rear lever ramp time from 0 to --rear-brake-bar [s] (default 0: a step)',
+    )
     parser.add_argument('--stop-speed-kmh', type=float, default=None, help='default 8')
     parser.add_argument(
         '--window-s',
@@ -105,6 +125,9 @@ def run(args: argparse.Namespace) -> dict[str, object]:
         'seed': args.seed,
         'initial_speed_kmh': args.initial_speed_kmh,
         'lever_pressure_bar': args.lever_pressure_bar,
+        'lever_rise_time_s': args.lever_rise_time_s,
+        'rear_lever_pressure_bar': args.rear_brake_bar,
+        'rear_lever_rise_time_s': args.rear_brake_rise_s,
         'stop_speed_kmh': args.stop_speed_kmh,
         'model': args.model,
     }
@@ -165,6 +188,9 @@ def run(args: argparse.Namespace) -> dict[str, object]:
             'seed': scenario.seed,
             'initial_speed_kmh': scenario.initial_speed_kmh,
             'lever_pressure_bar': scenario.lever_pressure_bar,
+            'lever_rise_time_s': scenario.lever_rise_time_s,
+            'rear_lever_pressure_bar': scenario.rear_lever_pressure_bar,
+            'rear_lever_rise_time_s': scenario.rear_lever_rise_time_s,
             'stop_speed_kmh': scenario.stop_speed_kmh,
             'model': scenario.model,
             'window_s': args.window_s,

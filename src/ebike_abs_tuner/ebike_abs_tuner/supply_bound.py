@@ -78,6 +78,8 @@ BOUND_EPISODE_DTYPE = np.dtype(
     [
         ('lever_pressure_bar', np.float64),  # rider's lever pressure (ramp target)
         ('lever_rise_time_s', np.float64),  # lever ramp duration (0: step)
+        ('rear_lever_pressure_bar', np.float64),  # rider's rear lever (two-wheel; 0: none)
+        ('rear_lever_rise_time_s', np.float64),  # its ramp duration
         ('stop_speed_mps', np.float64),  # episode ends below this speed
         ('pressure_rate_barps', np.float64),  # supply rate: fastest pressure rise
         ('max_steps', np.int64),  # control periods at most (duration or window)
@@ -172,6 +174,8 @@ def supply_bound(
         row = episodes[i]
         row['lever_pressure_bar'] = scenario.lever_pressure_bar
         row['lever_rise_time_s'] = scenario.lever_rise_time_s
+        row['rear_lever_pressure_bar'] = scenario.rear_lever_pressure_bar
+        row['rear_lever_rise_time_s'] = scenario.rear_lever_rise_time_s
         row['stop_speed_mps'] = scenario.stop_speed_mps
         row['pressure_rate_barps'] = model.bike.brake.pressure_rate_barps
         duration = min(scenario.max_duration_s, window_s or math.inf)
@@ -213,11 +217,12 @@ def _bound_batch(state, outputs, scratch, plant, episodes, period, results, trac
 
 
 @njit
-def _trial_margin(i, state, scratch, plant, start_bar, target_bar, episode, period):
+def _trial_margin(i, state, scratch, plant, start_bar, target_bar, rear_bar, episode, period):
     """Feasibility margin (>= 0: feasible) of a period simulated on the trial copy of ``state[i]``.
 
     The caliper starts at ``start_bar`` and the plant's hydraulics raise it toward ``target_bar``
-    at the supply rate (hold valve open, ``target_bar`` as the lever input). The margin is the
+    at the supply rate (hold valve open, ``target_bar`` as the lever input; the rear lever at
+    ``rear_bar``, the rider's, which no valve controller changes). The margin is the
     relaxed slip's distance above the peak slip of the surface under the front contact at the
     period's end and, pitch-safe, :data:`PITCH_MARGIN_WEIGHT` times the deceleration's distance
     below the tip-over limit, whichever is smaller. ``scratch`` is ``(trial state, trial
@@ -240,6 +245,7 @@ def _trial_margin(i, state, scratch, plant, start_bar, target_bar, episode, peri
         bike[i],
         period,
         episode.substeps,
+        rear_bar,
     )
     peak_slip = peak_slips[i, segment_index(surfaces[i], trial[i, bd.S_POSITION])]
     margin = trial[i, bd.S_RELAXED_SLIP] - peak_slip
@@ -252,7 +258,9 @@ def _trial_margin(i, state, scratch, plant, start_bar, target_bar, episode, peri
 
 
 @njit
-def _best_pressure(i, state, scratch, plant, supply_bar, high, high_margin, episode, period):
+def _best_pressure(
+    i, state, scratch, plant, supply_bar, high, high_margin, rear_bar, episode, period
+):
     """Largest pressure in ``[0, high]`` with a margin >= 0 (:func:`_trial_margin`).
 
     ``high`` (the supply envelope at the period's end) has the margin ``high_margin`` < 0. A
@@ -267,7 +275,7 @@ def _best_pressure(i, state, scratch, plant, supply_bar, high, high_margin, epis
     while True:
         low = min(max(low, 0.0), high)
         low_margin = _trial_margin(
-            i, state, scratch, plant, min(low, supply_bar), low, episode, period
+            i, state, scratch, plant, min(low, supply_bar), low, rear_bar, episode, period
         )
         if low_margin >= 0.0:
             break
@@ -283,7 +291,7 @@ def _best_pressure(i, state, scratch, plant, supply_bar, high, high_margin, epis
         middle = (low * high_margin - high * low_margin) / (high_margin - low_margin)
         middle = min(max(middle, low + 0.01 * (high - low)), high - 0.01 * (high - low))
         margin = _trial_margin(
-            i, state, scratch, plant, min(middle, supply_bar), middle, episode, period
+            i, state, scratch, plant, min(middle, supply_bar), middle, rear_bar, episode, period
         )
         if margin >= 0.0:
             low, low_margin = middle, margin
@@ -319,21 +327,32 @@ def _bound_episode(i, state, outputs, scratch, plant, episode, period, result, t
     for k in range(episode.max_steps):
         time_s = k * period
         lever = lever_pressure_at(time_s, episode.lever_pressure_bar, episode.lever_rise_time_s)
+        rear_lever = lever_pressure_at(
+            time_s, episode.rear_lever_pressure_bar, episode.rear_lever_rise_time_s
+        )
         if record:
             trace = traces[i, k]
             trace[0] = time_s
             trace[1] = row[bd.S_SPEED]
             trace[2] = row[bd.S_PRESSURE]
             trace[3] = row[bd.S_RELAXED_SLIP]
-        margin = _trial_margin(i, state, scratch, plant, supply, lever, episode, period)
+        margin = _trial_margin(i, state, scratch, plant, supply, lever, rear_lever, episode, period)
         next_supply = trial[i, bd.S_PRESSURE]
         if episode.peak_holding and margin < 0.0:
             # the tyre (or the pitch limit) limits: the largest pressure that keeps within it
             pressure = _best_pressure(
-                i, state, scratch, plant, supply, next_supply, margin, episode, period
+                i, state, scratch, plant, supply, next_supply, margin, rear_lever, episode, period
             )
             _trial_margin(
-                i, state, scratch, plant, min(pressure, supply), pressure, episode, period
+                i,
+                state,
+                scratch,
+                plant,
+                min(pressure, supply),
+                pressure,
+                rear_lever,
+                episode,
+                period,
             )
             tyre_limited += period
         supply = next_supply

@@ -56,9 +56,9 @@ the parameter vector, ``Scenario.model``):
     ``m g d + h F_x < 0`` (F_zr, hence F_xr, reaches 0 there), so the pitch model is unchanged;
     a lifted rear wheel has no tyre force and a braked one stops within milliseconds
     (``T_r / J_r``; its relaxed slip, a property of the contact patch, is kept while lifted and
-    relaxes again once the rear lands). Unbraked (``P_r = 0``) the rear wheel on the ground rolls with the bike
-    without slip, as before, so every front-only number is unchanged (its slip under the
-    bearing drag alone, ``M_b / (R_r F_zr)`` ~ 1e-4, is neglected).
+    relaxes again once the rear lands). Unbraked (``P_r = 0``) the rear wheel on the ground
+    rolls with the bike without slip, as before, so every front-only number is unchanged (its
+    slip under the bearing drag alone, ``M_b / (R_r F_zr)`` ~ 1e-4, is neglected).
 
 Sign convention (the thesis mixes signs; this is the one used throughout the project):
 

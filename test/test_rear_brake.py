@@ -12,8 +12,19 @@ import pytest
 from builtin_interfaces.msg import Time
 from rclpy.parameter import Parameter
 
+from ebike_abs_controller.brake_supervisor import (
+    CAUSE_LIFT_OFF,
+    CAUSE_NONE,
+    initial_supervisor_state,
+    supervise,
+)
+from ebike_abs_controller.commands import COMMAND_APPLY, COMMAND_HOLD, COMMAND_RELEASE
 from ebike_abs_controller.config import ConfigError
 from ebike_abs_controller.controller import load_controller_settings
+from ebike_abs_controller.reference_speed import (
+    REFERENCE_STATE_DTYPE,
+    update_reference,
+)
 from ebike_abs_controller.tyre import friction_coefficient
 from ebike_abs_plant import bike_dynamics as bd
 from ebike_abs_plant.plant_node import PlantEpisode, PlantModels, PlantNode
@@ -265,3 +276,85 @@ def test_the_plant_node_declares_the_rear_lever(ros_context):
             context=ros_context,
             parameter_overrides=[Parameter('rear_lever_pressure_bar', value=-3.0)],
         )
+
+
+# --- the bike controller with a rear brake ----------------------------------------------------
+
+
+def reference_after(front_mps, front_accel_mps2, rear_ok, rear_mps, rear_accel_mps2):
+    """The reference record after 20 samples of constant wheel estimates."""
+    params = load_controller_settings().controller_params('cbm').bike.reference.record()
+    ref = np.zeros(1, dtype=REFERENCE_STATE_DTYPE)
+    for k in range(20):
+        update_reference(
+            ref[0], k * 0.001, front_mps, front_accel_mps2, rear_ok, rear_mps, rear_accel_mps2,
+            params,
+        )  # fmt: skip
+    return ref[0]
+
+
+def test_the_reference_is_the_rear_wheel_unless_it_is_evidently_slower_than_the_front():
+    # unbraked rear, braked front: the rear is the reference and the front's slip is measured
+    ref = reference_after(6.3, -7.0, True, 7.0, -7.0)
+    assert ref['speed_mps'] == 7.0 and ref['rear_used'] and not ref['front_faster']
+    assert ref['slip'] == pytest.approx(-0.1) and ref['decel_mps2'] == pytest.approx(7.0)
+    # within the margin (2 % + 0.1 m/s) the rear still is: estimate noise, not a rear brake
+    assert reference_after(7.2, -5.0, True, 7.0, -6.0)['rear_used']
+    # a rear wheel slipping under the rear brake: the faster front is the reference, with its
+    # deceleration (the rear's is its slip growing)
+    ref = reference_after(6.6, -4.0, True, 5.5, -30.0)
+    assert ref['speed_mps'] == 6.6 and ref['front_faster'] and not ref['rear_used']
+    assert ref['slip'] == 0.0 and ref['decel_mps2'] == pytest.approx(4.0)
+    # not a front wheel spinning up after a release: its estimate overshoots the bike speed
+    assert reference_after(7.5, 60.0, True, 7.0, -7.0)['rear_used']
+
+
+def lift_off_commands(decel_mps2, rear_ok, rear_departed):
+    params = load_controller_settings().controller_params('cbm').as_array()['supervisor'][()]
+    state = initial_supervisor_state(1)
+    return [
+        supervise(
+            state[0],
+            k * 0.001,
+            COMMAND_APPLY,
+            rear_ok,
+            0.0,
+            -0.1,
+            decel_mps2,
+            -decel_mps2,
+            params,
+            rear_departed,
+        )  # fmt: skip
+        for k in range(10)
+    ][-1]
+
+
+def test_a_departed_rear_wheel_keeps_the_deceleration_limit_of_the_lift_off_protection():
+    # the limit 7.35 m/s^2: hold from 0.85 of it, release from 1.0 (config/cbm.params.yaml)
+    assert lift_off_commands(7.5, False, True) == (COMMAND_RELEASE, CAUSE_LIFT_OFF)
+    assert lift_off_commands(6.5, False, True) == (COMMAND_HOLD, CAUSE_NONE)
+    assert lift_off_commands(5.0, False, True) == (COMMAND_APPLY, CAUSE_NONE)
+    # no rear sensor at all: the front-only controller as before (no rear, no protection)
+    assert lift_off_commands(7.5, False, False) == (COMMAND_APPLY, CAUSE_NONE)
+
+
+@pytest.mark.parametrize('surface', ['dry', 'wet'])
+def test_the_bike_controller_with_a_rear_brake_locks_neither_the_front_nor_pitches_over(
+    runner, abs_off, surface
+):
+    # 20 and 40 bar on the rear lock it as the front brake unloads it (the realistic hard case:
+    # the rear reads far below the bike); ABS off goes over the bars
+    bike = load_controller_settings().controller_params('cbm')
+    front_only = flat(runner, surface)
+    stops = [front_only.with_changes(rear_lever_pressure_bar=bar) for bar in (20.0, 40.0)]
+    stops.append(stops[0].with_changes(rear_lever_rise_time_s=0.2))
+    result = runner.run([*stops, front_only, stops[0]], [bike] * 4 + [abs_off])
+    reference_m = result.episode(3)['braking_distance_m']  # ABS on without the rear brake
+    assert result.pitch_over[4]
+    for i in range(3):
+        episode = result.episode(i)
+        assert episode['stopped'] and not episode['pitch_over'], (i, episode)
+        assert episode['max_rear_lift_m'] <= 0.05
+        assert not episode['locked'] and episode['locked_time_s'] == 0.0
+        assert episode['rear_locked_time_s'] > 0.3  # the rear did lock
+        assert episode['braking_distance_m'] < reference_m  # the rear brake still helps

@@ -38,6 +38,17 @@ Either action counts as the lift-off protection being active (``AbsStatus``); a 
 commands has the cause ``LIFT_OFF``. ``enabled`` false (``lift_off_protection: false``) is the
 expert mode: no limit on the front pressure.
 
+**Rear wheel departed.** A rear wheel whose stream is there but no longer turns with the bike
+(the controller falls back to the front-only bound) has been locked by the rider's rear brake,
+or lifted while braked: both stop it within milliseconds, and from its speed alone the bike
+cannot tell which. Since it may be the dangerous one, the deceleration part of the lift-off
+protection stays on
+(``rear_departed``): HOLD at ``hold_fraction`` of the limit, RELEASE at ``release_fraction``,
+on the front-only deceleration estimate (from the front wheel while it grips). The slip safety
+net and the rear-wheel cue need the rear reference and stay off. The total deceleration, rear
+tyre force included, is what unloads the rear (the rear load is ``m g d / L - m |a| h / L``),
+so the limit is the same with a rear brake.
+
 State: one record of :data:`SUPERVISOR_STATE_DTYPE` per episode; parameters: a record of
 :data:`SUPERVISOR_PARAMS_DTYPE` (:meth:`SupervisorParams.record`).
 """
@@ -140,7 +151,18 @@ def reset_supervisor(sup):
 
 
 @njit
-def supervise(sup, time_s, command, rear_ok, slip, peak_slip, decel_mps2, rear_accel_mps2, params):
+def supervise(
+    sup,
+    time_s,
+    command,
+    rear_ok,
+    slip,
+    peak_slip,
+    decel_mps2,
+    rear_accel_mps2,
+    params,
+    rear_departed=False,
+):
     """Final valve command and the cause of a RELEASE it commands itself.
 
     Parameters
@@ -152,7 +174,8 @@ def supervise(sup, time_s, command, rear_ok, slip, peak_slip, decel_mps2, rear_a
     command : int
         The CBM's command.
     rear_ok : bool
-        The reference comes from the rear wheel (else both functions are idle).
+        The reference comes from the rear wheel (else both functions are idle, but for the
+        deceleration limit of a departed rear wheel).
     slip : float
         Front-wheel slip estimate.
     peak_slip : float
@@ -162,6 +185,9 @@ def supervise(sup, time_s, command, rear_ok, slip, peak_slip, decel_mps2, rear_a
     rear_accel_mps2 : float
         Rear-wheel rim acceleration estimate (negative when slowing).
     params : record of SUPERVISOR_PARAMS_DTYPE
+    rear_departed : bool
+        Not ``rear_ok`` although the rear stream is there and sound: the rear wheel stopped
+        turning with the bike (locked by the rear brake, or lifted; module docstring).
 
     Returns
     -------
@@ -172,6 +198,8 @@ def supervise(sup, time_s, command, rear_ok, slip, peak_slip, decel_mps2, rear_a
     if not rear_ok:
         reset_supervisor(sup)
         sup.time_s = time_s
+        if rear_departed and params.lift_enabled:
+            return _deceleration_limit(sup, command, decel_mps2, params)
         return command, CAUSE_NONE
     if params.net_enabled:
         if slip < params.net_slip_factor * peak_slip:
@@ -216,4 +244,17 @@ def supervise(sup, time_s, command, rear_ok, slip, peak_slip, decel_mps2, rear_a
     sup.time_s = time_s
     if sup.net_active:
         return COMMAND_RELEASE, CAUSE_SLIP_SAFETY_NET
+    return command, CAUSE_NONE
+
+
+@njit
+def _deceleration_limit(sup, command, decel_mps2, params):
+    """The lift-off protection on the deceleration alone (a departed rear wheel)."""
+    limit = params.pitch_limit_mps2
+    if decel_mps2 >= params.release_fraction * limit:
+        sup.lift_active = True
+        return COMMAND_RELEASE, CAUSE_LIFT_OFF
+    if decel_mps2 >= params.hold_fraction * limit and command == COMMAND_APPLY:
+        sup.lift_active = True
+        return COMMAND_HOLD, CAUSE_NONE
     return command, CAUSE_NONE

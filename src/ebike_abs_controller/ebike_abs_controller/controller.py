@@ -15,7 +15,10 @@ Kinds (``ControllerParams.kind``) and modes:
        (:mod:`~ebike_abs_controller.edge_timing_estimator`; ideal samples directly);
     3. reference speed (the rear wheel when its stream is present and plausible, else the
        front-only bound), slip estimate and bike deceleration
-       (:mod:`~ebike_abs_controller.reference_speed`);
+       (:mod:`~ebike_abs_controller.reference_speed`); a sound rear stream that stops turning
+       with the bike (locked by the rider's rear brake, or lifted) is a *departed* rear wheel,
+       for which the lift-off protection keeps its deceleration limit
+       (:mod:`~ebike_abs_controller.brake_supervisor`);
     4. CBM gains scheduled on the friction estimate of the previous sample
        (:mod:`~ebike_abs_controller.gain_schedule`; an explicit surface fixes them);
     5. the CBM boundaries of table 3.1 (:mod:`~ebike_abs_controller.cbm`), then the slip safety
@@ -683,6 +686,8 @@ def _bike_step(row, time_s, front, rear, params):
     rear_speed = row.rear.omega_now_radps * rear_radius
     rear_ok = rear_ok and rear_speed >= REAR_PLAUSIBLE_FRACTION * front_speed - 1.0
     row.rear_ok = rear_ok
+    # a sound rear stream that no longer turns with the bike: locked by the rear brake, or lifted
+    rear_departed = rear.present and not row.rear_gate.fault and not rear_ok
     reference_mps = update_reference(
         row.reference,
         time_s,
@@ -725,6 +730,7 @@ def _bike_step(row, time_s, front, rear, params):
         row.reference.decel_mps2,
         row.rear.omega_dot_radps2 * rear_radius,
         params.supervisor,
+        rear_departed,
     )
     if supervisor_cause != CAUSE_NONE:
         cause = supervisor_cause

@@ -2,8 +2,17 @@
 
 In the thesis scenario only the front brake acts, so the **rear wheel rolls with the bike**: its
 speed ``omega_r R_r`` is the bike speed (as production e-bike ABS uses it), and its deceleration
-``-omega_dot_r R_r`` is the bike's. When the rear stream is absent, stale or implausible, the
-reference falls back to the front-only bound of round 1 (:mod:`ebike_abs_controller.cbm`)::
+``-omega_dot_r R_r`` is the bike's. A rider who also pulls the rear lever (no ABS on the rear)
+makes the rear wheel slip: it then turns slower than the bike, and once it is evidently slower
+than the front wheel (by more than :data:`FASTER_FRONT_FRACTION` of its speed plus
+:data:`FASTER_FRONT_MARGIN_MPS`) while the front is not spinning up, the front wheel, the faster
+of the two and so the closer to the bike, is the reference, with its deceleration (the slip
+estimate is then 0: the front slips less than the rear, by how much is unknown). Unbraked, the
+rear reads that much below the front only while a released front wheel spins up (its estimate,
+extrapolated at 50-80 m/s^2, overshoots the bike speed for a few milliseconds), which is
+excluded, so without a rear brake nothing changes. When the rear stream is absent, stale or
+implausible (a rear wheel locked by its brake, or lifted), the reference falls back to the
+front-only bound of round 1 (:mod:`ebike_abs_controller.cbm`)::
 
     v_ref(t_k) = max(omega_f R_f, v_ref(t_k-1) - a_ref (t_k - t_k-1))
 
@@ -29,6 +38,10 @@ from ebike_abs_controller.gain_table import check_fields
 from ebike_abs_controller.jit import njit
 
 SLIP_SPEED_FLOOR_MPS = 0.1  # slip denominators are floored here (as the plant's)
+# the front wheel is the reference when it turns faster than the rear by more than this fraction
+# of the rear's speed plus this margin (a rear wheel slipping under the rider's rear brake)
+FASTER_FRONT_FRACTION = 0.02
+FASTER_FRONT_MARGIN_MPS = 0.1
 
 REFERENCE_STATE_DTYPE = np.dtype(
     [
@@ -38,6 +51,7 @@ REFERENCE_STATE_DTYPE = np.dtype(
         ('decel_mps2', np.float64),  # filtered bike deceleration (positive when braking)
         ('slip', np.float64),  # front-wheel slip estimate
         ('rear_used', np.bool_),  # v_ref came from the rear wheel at the last sample
+        ('front_faster', np.bool_),  # rear_ok, but the front was evidently faster: its reference
     ]
 )
 
@@ -101,13 +115,24 @@ def update_reference(
     front_speed_mps, front_accel_mps2 : float
         Front-wheel rim speed and acceleration estimates.
     rear_ok : bool
-        The rear estimate is present, plausible and valid: it is the reference.
+        The rear estimate is present, plausible and valid: it is the reference, unless the
+        front wheel is evidently faster (module docstring).
     rear_speed_mps, rear_accel_mps2 : float
         Rear-wheel rim speed and acceleration estimates (ignored unless ``rear_ok``).
     params : record of REFERENCE_PARAMS_DTYPE
     """
     elapsed_s = time_s - ref.time_s if ref.started else 0.0
-    if rear_ok:
+    # (not while the front spins up: its estimate then overshoots the bike speed)
+    front_faster = (
+        rear_ok
+        and front_accel_mps2 <= 0.0
+        and front_speed_mps
+        > (1.0 + FASTER_FRONT_FRACTION) * rear_speed_mps + FASTER_FRONT_MARGIN_MPS
+    )
+    if front_faster:
+        speed = front_speed_mps
+        decel = -front_accel_mps2
+    elif rear_ok:
         speed = rear_speed_mps
         decel = -rear_accel_mps2
     else:
@@ -126,7 +151,8 @@ def update_reference(
     ref.speed_mps = speed
     ref.time_s = time_s
     ref.started = True
-    ref.rear_used = rear_ok
+    ref.rear_used = rear_ok and not front_faster
+    ref.front_faster = front_faster
     slip = (front_speed_mps - speed) / max(speed, SLIP_SPEED_FLOOR_MPS)
     ref.slip = min(max(slip, -1.0), 1.0)
     return speed

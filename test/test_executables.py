@@ -7,9 +7,12 @@ packages' setup.py files declare (read the way colcon reads them: distutils' run
 
 import json
 import os
+import shlex
 import shutil
+import signal
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -22,6 +25,7 @@ from ament_index_python.packages import (
 REPO_ROOT = Path(__file__).resolve().parents[1]
 PYTHON_PACKAGES = ['ebike_abs_plant', 'ebike_abs_controller', 'ebike_abs_tuner']
 ALL_PACKAGES = ['ebike_abs_msgs', *PYTHON_PACKAGES]
+BUILD_TIMEOUT_S = 600.0
 
 _READ_SETUP = """
 import json, sys
@@ -174,35 +178,80 @@ def test_missing_config_file_fails_the_build(tmp_path, package):
     assert 'config files listed in setup.py do not exist' in done.stderr
 
 
+class InstallElsewhere:
+    """colcon builds of the Python packages into other build/install bases, in the background.
+
+    Both variants (copy and ``--symlink-install``) build one after the other in one process of
+    their own, started when pytest has collected this module (``conftest.py`` calls
+    :func:`start_background_build`), so they overlap the single-threaded tests before them. In
+    directories of their own, not pytest's tmp_path (pytest removes old base directories of
+    other sessions of the same user when it starts).
+    """
+
+    VARIANTS = {'copy': [], 'symlink': ['--symlink-install']}
+
+    def __init__(self, colcon: str) -> None:
+        self._directory = tempfile.TemporaryDirectory(prefix='ebike_abs_install_elsewhere_')
+        self.base = Path(self._directory.name)
+        commands = []
+        for variant, options in self.VARIANTS.items():
+            (self.base / variant).mkdir()
+            command = [
+                colcon,
+                '--log-base',
+                str(self.base / variant / 'log'),
+                'build',
+                '--base-paths',
+                *(str(REPO_ROOT / 'src' / package) for package in PYTHON_PACKAGES),
+                '--build-base',
+                str(self.base / variant / 'build'),
+                '--install-base',
+                str(self.base / variant / 'install'),
+                '--event-handlers',
+                'console_direct-',
+                *options,
+            ]
+            # each in its own directory: nothing may be written beside its three bases
+            commands.append(
+                f'cd {shlex.quote(str(self.base / variant))} && {shlex.join(command)}'
+                f' > {shlex.quote(str(self.base / (variant + ".log")))} 2>&1;'
+                f' echo $? > {shlex.quote(str(self.base / (variant + ".code")))}'
+            )
+        self.process = subprocess.Popen(
+            ['bash', '-c', '\n'.join(commands)], start_new_session=True
+        )  # fmt: skip
+
+    def wait(self, variant: str) -> Path:
+        """The directory holding ``variant``'s bases, once its build has ended (asserted ok)."""
+        code_path = self.base / f'{variant}.code'
+        try:
+            self.process.wait(timeout=BUILD_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            os.killpg(self.process.pid, signal.SIGKILL)
+            raise
+        log = self.base / f'{variant}.log'
+        assert code_path.read_text().strip() == '0', f'colcon build failed:\n{log.read_text()}'
+        return self.base / variant
+
+
+_builds: InstallElsewhere | None = None
+
+
+def start_background_build() -> InstallElsewhere:
+    """Start the install-elsewhere builds once per session (see :class:`InstallElsewhere`)."""
+    global _builds
+    if _builds is None:
+        colcon = shutil.which('colcon')
+        assert colcon, 'colcon not on PATH: is install/setup.bash sourced?'
+        _builds = InstallElsewhere(colcon)
+    return _builds
+
+
 @pytest.mark.parametrize('symlink', [False, True], ids=['copy', 'symlink'])
-def test_install_elsewhere_puts_config_and_scripts_in_place(tmp_path, setup_data, symlink):
+def test_install_elsewhere_puts_config_and_scripts_in_place(setup_data, symlink):
     """A build into other build/install bases, with and without --symlink-install, installs the
     config files and executables, and writes nothing outside its build, install and log bases."""
-    colcon = shutil.which('colcon')
-    assert colcon, 'colcon not on PATH: is install/setup.bash sourced?'
-    done = subprocess.run(
-        [
-            colcon,
-            '--log-base',
-            str(tmp_path / 'log'),
-            'build',
-            '--base-paths',
-            *(str(REPO_ROOT / 'src' / package) for package in PYTHON_PACKAGES),
-            '--build-base',
-            str(tmp_path / 'build'),
-            '--install-base',
-            str(tmp_path / 'install'),
-            '--event-handlers',
-            'console_direct-',
-            *(['--symlink-install'] if symlink else []),
-        ],
-        cwd=tmp_path,
-        capture_output=True,
-        text=True,
-        timeout=300,
-        check=False,
-    )
-    assert done.returncode == 0, f'colcon build failed:\n{done.stdout}\n{done.stderr}'
+    tmp_path = start_background_build().wait('symlink' if symlink else 'copy')
     for package, data in setup_data.items():
         prefix = tmp_path / 'install' / package
         assert (prefix / 'lib' / package).is_dir()

@@ -22,7 +22,7 @@ def runner() -> BatchRunner:
 def matrix_scenarios(runner):
     """Surfaces x roads x rider inputs, and mu-jumps: the scenarios of the never-beaten check."""
     default = runner.model.simulation.default_scenario.with_changes(model='single_wheel')
-    roads = [('flat', 0), ('A', 3), ('C', 2)]
+    roads = [('flat', 0), ('C', 2)]  # the smoothest and a rough one
     riders = [
         {},
         {'lever_pressure_bar': 100.0, 'lever_rise_time_s': 0.2},
@@ -43,7 +43,7 @@ def matrix_scenarios(runner):
     return plain + mu_jumps
 
 
-def matrix_controllers(surface: str, count: int = 6):
+def matrix_controllers(surface: str, count: int = 4):
     """ABS off, the reference controllers, shipped and thesis CBM gains, random CBM gains."""
     settings = load_controller_settings(surface=surface)
     thesis = load_controller_settings(

@@ -25,10 +25,12 @@ def runner() -> BatchRunner:
     return BatchRunner(PlantModel.thesis())
 
 
-def short_config(seed: int = 0, robust: str = 'none'):
+def short_config(seed: int = 0, robust: str = 'none', population: int = 20, generations: int = 8):
     """A short GA; robust none (the default scenario only) unless asked."""
     config = load_tuning_config()
-    ga = dataclasses.replace(config.ga, population_size=20, generations=8, seed=seed)
+    ga = dataclasses.replace(
+        config.ga, population_size=population, generations=generations, seed=seed
+    )
     fitness = dataclasses.replace(config.fitness, robust=robust)
     return dataclasses.replace(config, ga=ga, fitness=fitness)
 
@@ -69,9 +71,13 @@ def test_a_stop_that_pitches_over_is_penalised_like_a_lock(runner):
 def test_same_seed_same_result_different_seed_differs(runner):
     base = load_controller_settings(surface='wet').controller_params('cbm')
     scenario = runner.model.simulation.default_scenario
-    first = tune_surface('wet', short_config(seed=3), runner, base, scenario)
-    again = tune_surface('wet', short_config(seed=3), runner, base, scenario)
-    other = tune_surface('wet', short_config(seed=4), runner, base, scenario)
+
+    def tuned(seed):  # reproducibility needs no long search
+        return tune_surface(
+            'wet', short_config(seed, population=8, generations=3), runner, base, scenario
+        )
+
+    first, again, other = tuned(3), tuned(3), tuned(4)
     assert first.gains == again.gains and first.fitness == again.fitness
     assert not np.array_equal(first.ga.history[0].population, other.ga.history[0].population)
 

@@ -367,7 +367,7 @@ def format_summary(summary: dict[str, object]) -> str:
         if surface in GENE_SET_SECTIONS:
             settings = ', '.join(f'{name} {value:.4g}' for name, value in gains.items())
             lines.append(
-                f'{surface:<8}{settings} (default scenario on {entry["scenario_surface"]}: '
+                f'{surface:<9}{settings} (default scenario on {entry["scenario_surface"]}: '
                 f'{batch["braking_distance_m"]:.3f} m)'
             )
             continue
@@ -383,7 +383,7 @@ def format_summary(summary: dict[str, object]) -> str:
     robust = [(surface, e) for surface, e in summary['surfaces'].items() if e.get('train')]
     if robust:
         lines.append(
-            f'{"surface":<8}{"split":<7}{"n":>4}{"fitness":>9}{"eps mean":>10}{"eps worst":>11}'
+            f'{"surface":<9}{"split":<7}{"n":>4}{"fitness":>9}{"eps mean":>10}{"eps worst":>11}'
             f'{"bound mean [m]":>16}{">ABS off":>10}{"deep slip":>11}{"locked":>8}'
             f'{"pitched":>9}{"lift>lim":>10}{"max lift [m]":>14}'
         )
@@ -394,7 +394,7 @@ def format_summary(summary: dict[str, object]) -> str:
                     continue
                 label = {'train': 'train', 'test': 'test', 'shipped_gains_test': 'base'}[split]
                 lines.append(
-                    f'{surface:<8}{label:<7}{k["scenarios"]:>4}{k["fitness"]:>9.4f}'
+                    f'{surface:<9}{label:<7}{k["scenarios"]:>4}{k["fitness"]:>9.4f}'
                     f'{k["epsilon_mean"]:>10.4f}{k["epsilon_worst"]:>11.4f}'
                     f'{k["supply_bound_mean_m"]:>16.3f}{k["longer_than_abs_off"]:>10}'
                     f'{k["deep_slip_fraction_mean"]:>11.4f}{k["locked"]:>8}'

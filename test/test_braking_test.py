@@ -69,6 +69,11 @@ def test_summary_holds_the_kpis_of_every_run(wet_run):
         assert kpis['window_s'] == 0.85 and kpis['window_distance_m'] > 0.0
         # the bag's distance is the one the live observer saw
         assert kpis['braking_distance_m'] == pytest.approx(run['graph']['braking_distance_m'])
+        # beside what physics allows: the supply bound of the run's scenario, never beaten
+        assert 3.0 < kpis['supply_bound_m'] <= kpis['braking_distance_m']
+        assert kpis['epsilon'] == pytest.approx(kpis['braking_distance_m'] / kpis['supply_bound_m'])
+    bounds = {run['kpis']['supply_bound_m'] for run in summary['runs'].values()}
+    assert len(bounds) == 1  # one scenario, three controllers
     assert summary['runs']['wet-off']['kpis']['release_cycles'] == 0
 
 

@@ -17,9 +17,11 @@ from ebike_abs_controller.commands import COMMAND_APPLY, COMMAND_RELEASE
 from ebike_abs_controller.config import config_path
 from ebike_abs_controller.wheel_sample import WHEEL_SAMPLE_DTYPE
 from ebike_abs_plant.scenario import load_simulation_settings
+from ebike_abs_tuner import analyze, replay
 from ebike_abs_tuner import graph_episode as ge
-from ebike_abs_tuner import replay
 from ebike_abs_tuner.bag_io import BagWriter, make_typestore, read_custom_data, read_run_trace
+from ebike_abs_tuner.batch_runner import BatchRunner
+from ebike_abs_tuner.supply_bound import supply_bound
 from ebike_abs_tuner.wheel_streams import WheelStream, paired_rear_indices, read_ride
 
 CANONICAL_TOPICS = {f'/{topic}' for topic in ge.RECORDED_TOPICS}
@@ -256,3 +258,17 @@ def test_rear_samples_pair_as_the_node_pairs_them():
     # counters that do not match (rear ahead): the newest rear stamped no later
     ahead = wheel_stream([10, 11, 12], [0.0005, 0.0015, 0.0025])
     assert paired_rear_indices(front, ahead).tolist() == [-1, 0, 1, 2, 2]
+
+
+def test_analyze_measures_an_episode_bag_against_its_recorded_scenarios_supply_bound(
+    episode, tmp_path, capsys
+):
+    # analyze's own tests use synthetic bags; this module has a real episode bag at hand
+    assert analyze.main([str(episode.bag_path), '--output', str(tmp_path), '--json']) == 0
+    (run,) = json.loads(capsys.readouterr().out)['runs'].values()
+    scenario = load_simulation_settings().default_scenario.with_changes(surface='wet')
+    expected = supply_bound(BatchRunner(), [scenario]).braking_distance_m[0]
+    assert run['kpis']['supply_bound_m'] == pytest.approx(expected, rel=1e-12)
+    assert run['kpis']['epsilon'] == pytest.approx(episode.braking_distance_m / expected, rel=1e-6)
+    assert run['kpis']['epsilon'] >= 1.0
+    assert 'supply bound' in (tmp_path / 'report.md').read_text()

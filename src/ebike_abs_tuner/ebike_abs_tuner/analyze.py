@@ -16,13 +16,17 @@ wheel) are left empty.
 Any number of runs compare in ``overlay.png``: speed, slip and caliper pressure of every run on
 shared axes, each run's time measured from its brake onset (the first sample with caliper
 pressure, or, for wheel-speed-only runs, the first at 1 % below the initial speed), so runs that
-braked at different moments line up. Any error (missing or corrupt bag, absent topic, bad data)
-is one line on stderr and exit code 2.
+braked at different moments line up. A bag an episode wrote holds its scenario
+(``ebike_abs.scenario`` in its metadata): its run is measured against the supply bound of that
+scenario to the same stop speed (``supply_bound_m``, ``epsilon`` = distance / bound, see
+:mod:`ebike_abs_tuner.supply_bound`); other bags leave both empty. Any error (missing or
+corrupt bag, absent topic, bad data) is one line on stderr and exit code 2.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
@@ -33,7 +37,9 @@ import numpy as np
 
 from ebike_abs_controller.bike_parameters import load_bike_params
 from ebike_abs_controller.config import ConfigError
-from ebike_abs_tuner.bag_io import BagError, RunTrace, read_run_trace, run_label
+from ebike_abs_plant.scenario import Scenario
+from ebike_abs_tuner.bag_io import BagError, RunTrace, read_custom_data, read_run_trace, run_label
+from ebike_abs_tuner.graph_episode import METADATA_SCENARIO
 from ebike_abs_tuner.kpis import DEFAULT_WINDOW_S, KMH_PER_MPS, compute_kpis, pitch_kpis
 from ebike_abs_tuner.plots import plot_comparison, plot_overlay, plot_run
 from ebike_abs_tuner.report import (
@@ -42,6 +48,7 @@ from ebike_abs_tuner.report import (
     thesis_comparison_table,
     write_report,
 )
+from ebike_abs_tuner.supply_bound import with_supply_bounds
 from ebike_abs_tuner.wheel_streams import NO_COMMANDS_SOURCE, read_ride, wheel_speed_trace
 
 EXIT_ERROR = 2
@@ -171,6 +178,24 @@ def read_trace(bag: Path) -> RunTrace:
         return wheel_speed_trace(ride, wheel_radius_m=radius_m, label=run_label(bag))
 
 
+def recorded_scenario(bag: Path, stop_speed_kmh: float) -> Scenario | None:
+    """The scenario an episode recorded in ``bag``'s metadata, ending at ``stop_speed_kmh``.
+
+    None for a bag without one (a bike's log, an imported CSV, another writer's bag) or with one
+    this version cannot rebuild (older or newer fields): its run then has no supply bound.
+    """
+    text = read_custom_data(bag).get(METADATA_SCENARIO)
+    if text is None:
+        return None
+    try:
+        fields = json.loads(text)
+        known = {f.name for f in dataclasses.fields(Scenario)}
+        scenario = Scenario(**{k: v for k, v in fields.items() if k in known})
+        return scenario.with_changes(stop_speed_kmh=stop_speed_kmh)
+    except (json.JSONDecodeError, AttributeError, TypeError, ValueError, ConfigError):
+        return None
+
+
 def brake_onset_s(trace: RunTrace, kpis: dict[str, object]) -> float:
     """Alignment instant of a run: the KPIs' brake onset, else the speed 1 % below v0."""
     onset = kpis.get('brake_onset_s')
@@ -219,6 +244,10 @@ def analyze(args: argparse.Namespace) -> dict[str, object]:
         )
         for trace in traces
     }
+    with_supply_bounds(
+        [runs[trace.label] for trace in traces],
+        [recorded_scenario(trace.bag_path, args.stop_speed_kmh) for trace in traces],
+    )
     plots = {
         trace.label: plot_run(
             trace,

@@ -78,6 +78,7 @@ from ebike_abs_tuner.report import (
     parse_run_label,
     thesis_comparison_table,
 )
+from ebike_abs_tuner.supply_bound import with_supply_bounds
 
 PROG = 'braking_test'
 PACKAGE = 'ebike_abs_tuner'
@@ -395,6 +396,8 @@ def analyse(
         )
         if run.mode == 'oracle':
             oracle_adhesion[run.group] = kpis[run.name]['adhesion_utilisation']
+    # every run beside what physics allows its scenario (one batch for the whole matrix)
+    with_supply_bounds([kpis[run.name] for run in ok_runs], [run.scenario for run in ok_runs])
     plots: dict[str, str] = {}
     for run in ok_runs:
         # no k1/k3 lines: with surface auto the boundaries move with the friction estimate

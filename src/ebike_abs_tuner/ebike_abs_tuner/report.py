@@ -40,6 +40,8 @@ def _flag(value: object) -> str:
 KPI_ROWS: tuple[tuple[str, str, Callable[[object], str]], ...] = (
     ('initial_speed_mps', 'initial speed [m/s]', _number(2)),
     ('braking_distance_m', 'braking distance to stop speed [m]', _number(3)),
+    ('supply_bound_m', 'supply bound to stop speed [m]', _number(3)),
+    ('epsilon', 'epsilon = distance / supply bound', _number(3)),
     ('stop_time_s', 'time to stop speed [s]', _number(3)),
     ('window_distance_m', 'distance within window [m]', _number(3)),
     ('mfdd_mps2', 'MFDD (R78/R13) [m/s^2]', _number(2)),

@@ -432,3 +432,24 @@ def references(
         'abs_off_distance_m': off['braking_distance_m'],
         'distance_to_abs_off': distance_m / off['braking_distance_m'],
     }
+
+
+def with_supply_bounds(
+    kpis: Sequence[dict[str, object]], scenarios: Sequence[Scenario | None]
+) -> None:
+    """Add ``supply_bound_m`` and ``epsilon`` (distance / bound) to each run's ``kpis``.
+
+    One batch of :func:`supply_bound` on the default plant model for the runs whose scenario is
+    known; a run without one (a bike's log) gets None for both, as does a run that did not reach
+    its stop speed.
+    """
+    known = [i for i, scenario in enumerate(scenarios) if scenario is not None]
+    bounds = {}
+    if known:
+        result = supply_bound(BatchRunner(), [scenarios[i] for i in known])
+        bounds = dict(zip(known, result.braking_distance_m, strict=True))
+    for i, run in enumerate(kpis):
+        bound = bounds.get(i)
+        distance = run.get('braking_distance_m')
+        run['supply_bound_m'] = None if bound is None else float(bound)
+        run['epsilon'] = None if bound is None or distance is None else float(distance / bound)

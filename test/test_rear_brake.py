@@ -358,20 +358,3 @@ def test_the_bike_controller_with_a_rear_brake_locks_neither_the_front_nor_pitch
         assert not episode['locked'] and episode['locked_time_s'] == 0.0
         assert episode['rear_locked_time_s'] > 0.3  # the rear did lock
         assert episode['braking_distance_m'] < reference_m  # the rear brake still helps
-
-
-@pytest.mark.parametrize('surface', ['snow', 'ice'])
-def test_with_the_rear_locked_on_low_friction_the_front_keeps_turning(runner, abs_off, surface):
-    # the rear locks at once; when the front then starts to lock too, the locked rear must not
-    # become the reference again (it reads as slow as a locking front: the controller went
-    # passive and both wheels slid to the stop)
-    bike = load_controller_settings().controller_params('cbm')
-    stops = [flat(runner, surface, rear_lever_pressure_bar=bar) for bar in (20.0, 40.0)]
-    result = runner.run([*stops, *stops], [bike, bike, abs_off, abs_off])
-    for i in range(2):
-        with_abs, without = result.episode(i), result.episode(i + 2)
-        assert (
-            with_abs['stopped'] and with_abs['rear_locked_time_s'] > 0.5 * with_abs['stop_time_s']
-        )
-        assert without['locked']
-        assert with_abs['locked_time_s'] < 0.2 * without['locked_time_s'], (i, with_abs)

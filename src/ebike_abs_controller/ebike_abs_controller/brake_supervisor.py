@@ -44,10 +44,8 @@ or lifted while braked: both stop it within milliseconds, and from its speed alo
 cannot tell which. Since it may be the dangerous one, the deceleration part of the lift-off
 protection stays on
 (``rear_departed``): HOLD at ``hold_fraction`` of the limit, RELEASE at ``release_fraction``,
-on the front-only deceleration estimate (from the front wheel while it grips), and the slip
-safety net stays on with the front-only bound's slip estimate (which shows a front wheel
-locking faster than the bound falls: on snow and ice with the rear locked, both wheels locked
-otherwise). The rear-wheel cue needs the rear reference and is off. The total deceleration, rear
+on the front-only deceleration estimate (from the front wheel while it grips). The slip safety
+net and the rear-wheel cue need the rear reference and stay off. The total deceleration, rear
 tyre force included, is what unloads the rear (the rear load is ``m g d / L - m |a| h / L``),
 so the limit is the same with a rear brake.
 
@@ -176,8 +174,8 @@ def supervise(
     command : int
         The CBM's command.
     rear_ok : bool
-        The reference comes from the rear wheel (else both functions are idle, but for a
-        departed rear wheel: module docstring).
+        The reference comes from the rear wheel (else both functions are idle, but for the
+        deceleration limit of a departed rear wheel).
     slip : float
         Front-wheel slip estimate.
     peak_slip : float
@@ -197,9 +195,11 @@ def supervise(
         The command and CAUSE_SLIP_SAFETY_NET / CAUSE_LIFT_OFF when this stage commands the
         release, else CAUSE_NONE (a CBM release keeps its P-boundary cause).
     """
-    if not rear_ok and not rear_departed:
+    if not rear_ok:
         reset_supervisor(sup)
         sup.time_s = time_s
+        if rear_departed and params.lift_enabled:
+            return _deceleration_limit(sup, command, decel_mps2, params)
         return command, CAUSE_NONE
     if params.net_enabled:
         if slip < params.net_slip_factor * peak_slip:
@@ -222,17 +222,6 @@ def supervise(
         elif command == COMMAND_RELEASE and slip > params.release_gate_factor * peak_slip:
             command = COMMAND_HOLD
     sup.lift_active = False
-    if rear_departed:
-        # the front-only bound: the deceleration limit alone (no rear-wheel cue)
-        sup.decel_peak_mps2 = 0.0
-        sup.lift_release_until_s = -np.inf
-        cause = CAUSE_NONE
-        if params.lift_enabled:
-            command, cause = _deceleration_limit(sup, command, decel_mps2, params)
-        sup.time_s = time_s
-        if sup.net_active:
-            return COMMAND_RELEASE, CAUSE_SLIP_SAFETY_NET
-        return command, cause
     if params.lift_enabled:
         limit = params.pitch_limit_mps2
         near_limit = decel_mps2 >= params.hold_fraction * limit

@@ -229,7 +229,6 @@ CONTROLLER_STATE_DTYPE = np.dtype(
         ('friction', FRICTION_STATE_DTYPE),
         ('supervisor', SUPERVISOR_STATE_DTYPE),
         ('rear_ok', np.bool_),  # the reference came from the rear wheel at the last sample
-        ('rear_departed', np.bool_),  # the rear stream, sound, did not turn with the bike
         ('phase', np.int64),  # AbsStatus PHASE_* (PASSIVE for kind none)
         ('command', np.int64),  # last command
         ('release_count', np.int64),  # commands that switched to RELEASE
@@ -685,14 +684,10 @@ def _bike_step(row, time_s, front, rear, params):
     front_speed = row.front.omega_now_radps * front_radius
     front_accel = row.front.omega_dot_radps2 * front_radius
     rear_speed = row.rear.omega_now_radps * rear_radius
-    # a departed rear wheel is the reference again only once it is back up to the reference
-    # speed, not merely near a front wheel that may be locking too (both locked on snow)
-    plausible_mps = row.reference.speed_mps if row.rear_departed else front_speed
-    rear_ok = rear_ok and rear_speed >= REAR_PLAUSIBLE_FRACTION * plausible_mps - 1.0
+    rear_ok = rear_ok and rear_speed >= REAR_PLAUSIBLE_FRACTION * front_speed - 1.0
     row.rear_ok = rear_ok
     # a sound rear stream that no longer turns with the bike: locked by the rear brake, or lifted
     rear_departed = rear.present and not row.rear_gate.fault and not rear_ok
-    row.rear_departed = rear_departed
     reference_mps = update_reference(
         row.reference,
         time_s,

@@ -69,11 +69,14 @@ def test_summary_holds_the_kpis_of_every_run(wet_run):
         assert kpis['window_s'] == 0.85 and kpis['window_distance_m'] > 0.0
         # the bag's distance is the one the live observer saw
         assert kpis['braking_distance_m'] == pytest.approx(run['graph']['braking_distance_m'])
-        # beside what physics allows: the supply bound of the run's scenario, never beaten
-        assert 3.0 < kpis['supply_bound_m'] <= kpis['braking_distance_m']
+        # beside what physics allows: the (pitch-safe) supply bound of the run's scenario
+        assert kpis['supply_bound_m'] > 3.0
         assert kpis['epsilon'] == pytest.approx(kpis['braking_distance_m'] / kpis['supply_bound_m'])
+        # never beaten by a stop that keeps the rider on the bike (one over the bar ends early)
+        assert kpis['pitch_over'] or kpis['epsilon'] >= 1.0
     bounds = {run['kpis']['supply_bound_m'] for run in summary['runs'].values()}
     assert len(bounds) == 1  # one scenario, three controllers
+    assert not summary['runs']['wet-abs']['kpis']['pitch_over']
     assert summary['runs']['wet-off']['kpis']['release_cycles'] == 0
 
 

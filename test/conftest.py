@@ -20,8 +20,6 @@ import os
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 os.environ.setdefault('ROS_DOMAIN_ID', str(1 + os.getpid() % 100))
 
-import subprocess  # noqa: E402
-import sys  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import pytest  # noqa: E402
@@ -86,56 +84,15 @@ def quick_ga_config(repo_root, tmp_path) -> Path:
     return path
 
 
-# Modules that compile no numba kernel, run first: meanwhile numba_warm_up.py compiles on the other
-# core what the later modules need (a whole suite only; see pytest_collection_finish).
-KERNEL_FREE_MODULES = (
-    'test_lint',
-    'test_environment',
-    'test_interfaces',
-    'test_config',
-    'test_progress',
-    'test_bag_io',
-    'test_bag_survival',
-    'test_recorder',
-    'test_analyze',
-    'test_kpis',
-    'test_executables',
-)
-WARM_UP_MIN_MODULES = 10  # fewer collected modules: a targeted run, not worth two minutes of CPU
-_warm_up: subprocess.Popen | None = None
-
-
-def pytest_collection_modifyitems(session: pytest.Session, items: list[pytest.Item]) -> None:
-    """Run the kernel-free modules first (a stable sort: the order within each group stays)."""
-    items.sort(key=lambda item: getattr(item.module, '__name__', '') not in KERNEL_FREE_MODULES)
-
-
 def pytest_collection_finish(session: pytest.Session) -> None:
-    """Start the background work of the collected test modules.
+    """Start the background work of the collected test modules (``start_background_build``).
 
     test_bike_workspace.py and test_executables.py build workspaces with colcon (minutes, in
-    processes of their own, ``start_background_build``): they start now and overlap the tests
-    before them instead of adding to them. For a whole suite, ``numba_warm_up.py`` compiles the
-    kernels into the on-disk cache meanwhile, at a lower priority than the tests.
+    processes of their own): they start now and overlap the tests before them instead of adding
+    to them.
     """
-    global _warm_up
     modules = {item.module for item in session.items if getattr(item, 'module', None)}
     for module in sorted(modules, key=lambda module: module.__name__):
         start = getattr(module, 'start_background_build', None)
         if start is not None:
             start()
-    if len(modules) >= WARM_UP_MIN_MODULES and _warm_up is None:
-        _warm_up = subprocess.Popen(
-            [sys.executable, str(Path(__file__).with_name('numba_warm_up.py'))],
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL,
-            preexec_fn=lambda: os.nice(5),
-            start_new_session=True,
-        )
-
-
-def pytest_sessionfinish(session: pytest.Session) -> None:
-    """Stop a warm-up still compiling (an interrupted or short session)."""
-    if _warm_up is not None and _warm_up.poll() is None:
-        _warm_up.kill()
-        _warm_up.wait()

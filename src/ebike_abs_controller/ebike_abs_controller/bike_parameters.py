@@ -81,10 +81,9 @@ def caliper_torque_per_bar(
 
 
 @dataclass(frozen=True)
-class BrakeParams:
-    """Hydraulic caliper and pads of the front brake, behind the ABS valves (eq. 2.16)."""
+class CaliperParams:
+    """A hydraulic caliper and its pads (eq. 2.16)."""
 
-    pressure_rate_barps: float = bounded(0.0, strict_min=True)
     piston_radius_m: float = bounded(0.0, strict_min=True)
     disc_effective_radius_m: float = bounded(0.0, strict_min=True)
     pad_friction: float = bounded(0.0, strict_min=True)
@@ -99,25 +98,20 @@ class BrakeParams:
 
 
 @dataclass(frozen=True)
-class RearBrakeParams:
+class BrakeParams(CaliperParams):
+    """Hydraulic caliper and pads of the front brake, behind the ABS valves (eq. 2.16)."""
+
+    pressure_rate_barps: float = bounded(0.0, strict_min=True)
+
+
+@dataclass(frozen=True)
+class RearBrakeParams(CaliperParams):
     """The rear caliper (two-wheel model): no ABS valves, its pressure is the rear lever's.
 
     Eq. 2.16 with the rear disc; the rear lever pressure of the scenario
     (``rear_lever_pressure_bar``) reaches the caliper directly, as on e-bikes whose ABS
     modulates the front brake only.
     """
-
-    piston_radius_m: float = bounded(0.0, strict_min=True)
-    disc_effective_radius_m: float = bounded(0.0, strict_min=True)
-    pad_friction: float = bounded(0.0, strict_min=True)
-    pad_count: int = bounded(1)
-
-    @property
-    def torque_per_bar_nm(self) -> float:
-        """Rear brake torque per bar of rear lever pressure (:func:`caliper_torque_per_bar`)."""
-        return caliper_torque_per_bar(
-            self.piston_radius_m, self.disc_effective_radius_m, self.pad_friction, self.pad_count
-        )
 
 
 def pitch_limit_deceleration(

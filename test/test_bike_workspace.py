@@ -17,7 +17,6 @@ import shutil
 import signal
 import subprocess
 import sys
-import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -25,6 +24,7 @@ import pytest
 from rcl_interfaces.srv import ListParameters
 from rclpy.qos import qos_profile_sensor_data
 
+from background_job import BackgroundJob
 from ebike_abs_controller.node_params import seconds_stamp
 from ebike_abs_msgs.msg import ValveCommand, WheelSpeed
 from ros_helpers import spin_until
@@ -75,54 +75,33 @@ def run_sourced(script: str, setup: Path, cwd: Path, timeout_s: float):
 
 
 class BackgroundBuild:
-    """The bike workspace's colcon build, running in a process of its own.
+    """The bike workspace's colcon build, running in the background (:class:`BackgroundJob`).
 
     Started when pytest has collected this module's tests (``conftest.py`` calls
     :func:`start_background_build`), so the build (minutes on 2 cores, mostly cmake and gcc)
-    overlaps the single-threaded tests before it; the fixture waits for it. In a directory of
-    its own, not pytest's tmp_path: pytest removes old base directories of other sessions of
-    the same user when it starts.
+    overlaps the single-threaded tests before it; the fixture waits for it.
     """
 
     def __init__(self) -> None:
         assert (VENV / 'local_setup.bash').is_file(), f'{VENV} is not the bootstrapped venv'
-        self._directory = tempfile.TemporaryDirectory(prefix='ebike_abs_bike_ws_')
-        self.workspace = Path(self._directory.name)
+        self._job = BackgroundJob('ebike_abs_bike_ws_')
+        self.workspace = self._job.directory
         copy_bike_sources(self.workspace)
-        self.log_path = self.workspace / 'colcon_build.log'
-        with self.log_path.open('w') as log:
-            self.process = subprocess.Popen(
-                [
-                    'bash',
-                    '-c',
-                    f'set +u; source {VENV / "local_setup.bash"} && set -u && '
-                    'colcon build --event-handlers console_direct- '
-                    '--cmake-args -DBUILD_TESTING=OFF',
-                ],
-                cwd=self.workspace,
-                env=bike_shell_environment(),
-                stdout=log,
-                stderr=subprocess.STDOUT,
-                text=True,
-                start_new_session=True,
-            )
+        self._job.start(
+            f'set +u; source {VENV / "local_setup.bash"} && set -u && '
+            'colcon build --event-handlers console_direct- --cmake-args -DBUILD_TESTING=OFF',
+            env=bike_shell_environment(),
+        )
 
     def wait(self) -> Path:
         """The built workspace, once the build has succeeded."""
-        try:
-            code = self.process.wait(timeout=BUILD_TIMEOUT_S)
-        except subprocess.TimeoutExpired:
-            self.stop()
-            raise
-        assert code == 0, f'colcon build failed:\n{self.log_path.read_text()[-4000:]}'
+        code = self._job.wait(BUILD_TIMEOUT_S)
+        assert code == 0, f'colcon build failed:\n{self._job.log_path.read_text()[-4000:]}'
         return self.workspace
 
     def stop(self) -> None:
         """Kill a build still running (an interrupted session) and remove the workspace."""
-        if self.process.poll() is None:
-            os.killpg(self.process.pid, signal.SIGKILL)
-            self.process.wait()
-        self._directory.cleanup()
+        self._job.stop()
 
 
 _build: BackgroundBuild | None = None

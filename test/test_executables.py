@@ -9,10 +9,8 @@ import json
 import os
 import shlex
 import shutil
-import signal
 import subprocess
 import sys
-import tempfile
 from pathlib import Path
 
 import pytest
@@ -21,6 +19,8 @@ from ament_index_python.packages import (
     get_package_share_directory,
     get_packages_with_prefixes,
 )
+
+from background_job import BackgroundJob
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 PYTHON_PACKAGES = ['ebike_abs_plant', 'ebike_abs_controller', 'ebike_abs_tuner']
@@ -181,18 +181,16 @@ def test_missing_config_file_fails_the_build(tmp_path, package):
 class InstallElsewhere:
     """colcon builds of the Python packages into other build/install bases, in the background.
 
-    Both variants (copy and ``--symlink-install``) build one after the other in one process of
-    their own, started when pytest has collected this module (``conftest.py`` calls
-    :func:`start_background_build`), so they overlap the single-threaded tests before them. In
-    directories of their own, not pytest's tmp_path (pytest removes old base directories of
-    other sessions of the same user when it starts).
+    Both variants (copy and ``--symlink-install``) build one after the other in one
+    :class:`BackgroundJob`, started when pytest has collected this module (``conftest.py`` calls
+    :func:`start_background_build`), so they overlap the single-threaded tests before them.
     """
 
     VARIANTS = {'copy': [], 'symlink': ['--symlink-install']}
 
     def __init__(self, colcon: str) -> None:
-        self._directory = tempfile.TemporaryDirectory(prefix='ebike_abs_install_elsewhere_')
-        self.base = Path(self._directory.name)
+        self._job = BackgroundJob('ebike_abs_install_elsewhere_')
+        self.base = self._job.directory
         commands = []
         for variant, options in self.VARIANTS.items():
             (self.base / variant).mkdir()
@@ -217,20 +215,14 @@ class InstallElsewhere:
                 f' > {shlex.quote(str(self.base / (variant + ".log")))} 2>&1;'
                 f' echo $? > {shlex.quote(str(self.base / (variant + ".code")))}'
             )
-        self.process = subprocess.Popen(
-            ['bash', '-c', '\n'.join(commands)], start_new_session=True
-        )  # fmt: skip
+        self._job.start('\n'.join(commands))
 
     def wait(self, variant: str) -> Path:
         """The directory holding ``variant``'s bases, once its build has ended (asserted ok)."""
-        code_path = self.base / f'{variant}.code'
-        try:
-            self.process.wait(timeout=BUILD_TIMEOUT_S)
-        except subprocess.TimeoutExpired:
-            os.killpg(self.process.pid, signal.SIGKILL)
-            raise
+        self._job.wait(BUILD_TIMEOUT_S)
         log = self.base / f'{variant}.log'
-        assert code_path.read_text().strip() == '0', f'colcon build failed:\n{log.read_text()}'
+        code = (self.base / f'{variant}.code').read_text().strip()
+        assert code == '0', f'colcon build failed:\n{log.read_text()}'
         return self.base / variant
 
 

@@ -439,17 +439,17 @@ def with_supply_bounds(
 ) -> None:
     """Add ``supply_bound_m`` and ``epsilon`` (distance / bound) to each run's ``kpis``.
 
-    One batch of :func:`supply_bound` on the default plant model for the runs whose scenario is
-    known; a run without one (a bike's log) gets None for both, as does a run that did not reach
-    its stop speed.
+    One batch of :func:`supply_bound` on the default plant model, one episode per distinct
+    scenario (runs of one scenario with other controllers share it); a run without a scenario (a
+    bike's log) gets None for both, as does a run that did not reach its stop speed.
     """
-    known = [i for i, scenario in enumerate(scenarios) if scenario is not None]
+    distinct = list(dict.fromkeys(scenario for scenario in scenarios if scenario is not None))
     bounds = {}
-    if known:
-        result = supply_bound(BatchRunner(), [scenarios[i] for i in known])
-        bounds = dict(zip(known, result.braking_distance_m, strict=True))
-    for i, run in enumerate(kpis):
-        bound = bounds.get(i)
+    if distinct:
+        result = supply_bound(BatchRunner(), distinct)
+        bounds = dict(zip(distinct, result.braking_distance_m, strict=True))
+    for scenario, run in zip(scenarios, kpis, strict=True):
+        bound = bounds.get(scenario)
         distance = run.get('braking_distance_m')
         run['supply_bound_m'] = None if bound is None else float(bound)
         run['epsilon'] = None if bound is None or distance is None else float(distance / bound)

@@ -1,5 +1,6 @@
 """Tests of the bike controller's stages and pipeline (mode bike; issues 9, 11 and 14 item 1)."""
 
+import functools
 import math
 
 import numpy as np
@@ -206,7 +207,9 @@ def test_a_real_speed_change_is_followed_after_one_tooth_at_most():
 # --- plausibility gate ------------------------------------------------------------------------
 
 
+@functools.cache
 def gate_params():
+    """The default gate thresholds (built once: the settings take ~0.1 s to load)."""
     return bike_params().as_array()['gate'][()]
 
 

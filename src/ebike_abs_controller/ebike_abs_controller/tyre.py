@@ -6,6 +6,7 @@ braking, so the braking force is negative too.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -40,10 +41,19 @@ class TyreCoefficients:
 
     def peak(self) -> tuple[float, float]:
         """Braking slip (negative) and force coefficient F_x/F_z (negative) at the force peak."""
-        slips = np.linspace(-1.0, 0.0, 200001)
-        mu = friction_coefficient_array(slips, self.as_array())
-        index = int(np.argmin(mu))
-        return float(slips[index]), float(mu[index])
+        return _peak(self)
+
+
+@functools.lru_cache(maxsize=64)
+def _peak(tyre: TyreCoefficients) -> tuple[float, float]:
+    """:meth:`TyreCoefficients.peak` on a 5e-6 slip grid, once per coefficient set.
+
+    ~20 ms each, and every settings load asks for every surface's peak.
+    """
+    slips = np.linspace(-1.0, 0.0, 200001)
+    mu = friction_coefficient_array(slips, tyre.as_array())
+    index = int(np.argmin(mu))
+    return float(slips[index]), float(mu[index])
 
 
 def load_tyre_table(path: str | Path | None = None) -> dict[str, TyreCoefficients]:

@@ -3,7 +3,9 @@
 The algorithm follows the structure of MATLAB's ``ga`` that the thesis used (Global Optimization
 Toolbox):
 
-* the first generation is drawn uniformly inside the bounds;
+* the first generation is drawn uniformly inside the bounds, its first rows replaced by the
+  ``initial`` individuals given to :meth:`GeneticAlgorithm.run` (e.g. the hand-set settings, so a
+  known good point competes from the start and, by elitism, is never lost unless beaten);
 * each generation keeps ``elite_count`` best individuals unchanged (elitism);
 * of the remaining ``N - elite_count`` children, ``round(crossover_fraction * (N - elite_count))``
   are made by crossover of two tournament-selected parents, the rest by mutation of one
@@ -294,6 +296,7 @@ class GeneticAlgorithm:
         self,
         evaluate: Callable[[np.ndarray], np.ndarray],
         on_generation: Callable[[GenerationResult], None] | None = None,
+        initial: np.ndarray | None = None,
     ) -> GaResult:
         """Run all generations.
 
@@ -304,6 +307,9 @@ class GeneticAlgorithm:
             Called exactly once per generation.
         on_generation : Callable[[GenerationResult], None], optional
             Called after each generation has been evaluated (progress reports).
+        initial : np.ndarray, optional
+            Shape (K, D), K <= N: individuals that replace the first K of the uniformly drawn
+            first generation (the draws themselves are unchanged, same seed, same others).
 
         Returns
         -------
@@ -313,12 +319,16 @@ class GeneticAlgorithm:
         Raises
         ------
         ValueError
-            If ``evaluate`` returns an array of the wrong shape or of non-numeric values.
+            If ``evaluate`` returns an array of the wrong shape or of non-numeric values, or
+            ``initial`` is not (K <= N, D) inside the bounds.
         """
         s = self.settings
         rng = np.random.default_rng(s.seed)
         span = self.bounds_upper - self.bounds_lower
         population = self.bounds_lower + rng.random((s.population_size, self.gene_count)) * span
+        if initial is not None:
+            seeds = self._checked_initial(initial)
+            population[: seeds.shape[0]] = seeds
         history: list[GenerationResult] = []
         best_genes = population[0].copy()
         best_fitness = math.inf
@@ -348,6 +358,25 @@ class GeneticAlgorithm:
             if generation < s.generations:
                 population = self._next_generation(population, ranked, scale, rng)
         return GaResult(best_genes=best_genes, best_fitness=best_fitness, history=tuple(history))
+
+    def _checked_initial(self, initial: np.ndarray) -> np.ndarray:
+        """``initial`` as a (K, D) array, K <= N, every gene inside its bounds."""
+        seeds = np.atleast_2d(np.asarray(initial, dtype=float))
+        if seeds.ndim != 2 or seeds.shape[1] != self.gene_count:
+            raise ValueError(f'initial must have shape (K, {self.gene_count}), got {seeds.shape}')
+        if seeds.shape[0] > self.settings.population_size:
+            raise ValueError(
+                f'{seeds.shape[0]} initial individuals exceed the population of '
+                f'{self.settings.population_size}'
+            )
+        outside = ~((seeds >= self.bounds_lower) & (seeds <= self.bounds_upper))
+        if outside.any():
+            row, gene = (int(i) for i in np.argwhere(outside)[0])
+            raise ValueError(
+                f'initial[{row}][{gene}]={seeds[row, gene]!r} is outside its bounds '
+                f'[{self.bounds_lower[gene]!r}, {self.bounds_upper[gene]!r}]'
+            )
+        return seeds
 
     def _evaluate(
         self, evaluate: Callable[[np.ndarray], np.ndarray], population: np.ndarray

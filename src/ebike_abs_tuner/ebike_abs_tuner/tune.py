@@ -287,7 +287,15 @@ def run(args: argparse.Namespace) -> dict[str, object]:
             write_settings(
                 output / SETTINGS_FILES[r.surface], r, produced_by, config.gene_set(r.surface)
             )
-    history = [history_record(r, config.search.gene_names) for r in results]
+    history = [
+        history_record(
+            r,
+            config.gene_set(r.surface).space.gene_names
+            if r.surface in GENE_SET_SECTIONS
+            else config.search.gene_names,
+        )
+        for r in results
+    ]
     (output / HISTORY_FILE).write_text(json.dumps(history, indent=1))
     summary: dict[str, object] = {
         'elapsed_s': time.perf_counter() - started,
@@ -401,6 +409,12 @@ def format_summary(summary: dict[str, object]) -> str:
                     f'{k["pitch_over"]:>9}{k["rear_lift_over_limit"]:>10}'
                     f'{k["max_rear_lift_m"]:>14.3f}'
                 )
+                if k.get('constrained'):
+                    lines.append(
+                        f'{"":<9}{"":<7}{k["constrained"]:>4} constrained stops (flat): '
+                        f'{k["constraint_violations"]} broken, worst '
+                        f'{k["constrained_bound_ratio_worst"]:.3f} x bound'
+                    )
     lines.append(f'total {summary["elapsed_s"]:.1f} s')
     return '\n'.join(lines)
 

@@ -32,6 +32,13 @@ longer-than-ABS-off stops with many slightly shorter ones, which is exactly the 
 robust tune must avoid, while the worst case alone hangs the whole search on one scenario (often
 one no gain can fix) and is noisy. The test scenarios (``scenarios.test``) are never scored during
 the search; their KPIs are reported.
+
+A gene set may carry a **constraint** (``flat_constraint`` of section ``lift_off``: issue 11's
+flat acceptance): stops on the flat road (lever steps at given speeds, each surface of the set)
+added to the training scenarios, scored like every other, plus ``penalty`` when the stop breaks
+the constraint: longer than ``bound_ratio_limit`` x its supply bound, pitched over, or the rear
+wheel lifted more than ``rear_lift_limit_m``. A gene set may also put the base controller's own
+values (the hand-set settings) into the GA's first generation (``seed_with_base``).
 """
 
 from __future__ import annotations
@@ -48,6 +55,7 @@ import numpy as np
 from ebike_abs_controller.config import ConfigError, config_path, load_yaml
 from ebike_abs_controller.controller import ControllerParams, ControllerSettings
 from ebike_abs_controller.gain_table import SurfaceGains
+from ebike_abs_plant.road import FLAT
 from ebike_abs_plant.scenario import Scenario
 from ebike_abs_tuner.batch_runner import (
     K_CUT_SHORT,
@@ -151,6 +159,16 @@ class SearchSpace:
         """``base`` with the settings of one gene vector written in."""
         return with_gains(base, self.gains(genes), self.params)
 
+    def genes_of(self, params: ControllerParams) -> np.ndarray:
+        """The gene vector (D,) of the settings ``params`` holds (the inverse of controller)."""
+        values = []
+        for name in self.gene_names:
+            value: object = params
+            for part in (self.params.get(name) or _field_path(params, name)).split('.'):
+                value = getattr(value, part)
+            values.append(float(value))
+        return np.array(values)
+
 
 @dataclass(frozen=True)
 class FitnessSettings:
@@ -195,14 +213,64 @@ class FitnessSettings:
 
 
 @dataclass(frozen=True)
+class FlatStopConstraint:
+    """Issue 11's flat acceptance as constrained training stops (``lift_off.flat_constraint``).
+
+    Each of ``stops`` (initial speed [km/h], lever step [bar]) on the flat road, two-wheel model,
+    on every surface of the gene set, joins the training scenarios; a candidate whose stop is
+    longer than ``bound_ratio_limit`` x its (pitch-safe) supply bound, pitches over or lifts the
+    rear wheel beyond the fitness's ``rear_lift_limit_m`` gets ``penalty`` on that stop's score.
+    """
+
+    stops: tuple[tuple[float, float], ...]
+    bound_ratio_limit: float = 1.05  # issue 11: each flat stop <= 1.05 x its pitch-safe bound
+    penalty: float = 50.0
+
+    def __post_init__(self) -> None:
+        if not self.stops or any(len(stop) != 2 for stop in self.stops):
+            raise ConfigError(f'flat_constraint stops {self.stops!r}: [[speed km/h, bar], ...]')
+        for speed_kmh, lever_bar in self.stops:
+            if not (9.0 < speed_kmh <= 120.0 and 0.0 < lever_bar <= 300.0):
+                raise ConfigError(
+                    f'flat_constraint stop [{speed_kmh}, {lever_bar}]: speed in (9, 120] km/h, '
+                    'lever in (0, 300] bar'
+                )
+        if not (math.isfinite(self.bound_ratio_limit) and self.bound_ratio_limit >= 1.0):
+            raise ConfigError(
+                f'flat_constraint bound_ratio_limit {self.bound_ratio_limit!r} must be >= 1'
+            )
+        if not (math.isfinite(self.penalty) and self.penalty > 0.0):
+            raise ConfigError(f'flat_constraint penalty {self.penalty!r} must be > 0')
+
+    def scenarios(self, surfaces: Sequence[str], base: Scenario) -> tuple[Scenario, ...]:
+        """The constrained stops: ``base`` on the flat road with each lever step, per surface."""
+        return tuple(
+            base.with_changes(
+                surface=surface,
+                road_class=FLAT,
+                model='two_wheel',
+                initial_speed_kmh=float(speed_kmh),
+                lever_pressure_bar=float(lever_bar),
+                lever_rise_time_s=0.0,
+            )
+            for surface in surfaces
+            for speed_kmh, lever_bar in self.stops
+        )
+
+
+@dataclass(frozen=True)
 class GeneSet:
     """Settings every surface shares, tuned with ``surface: auto`` (a section like ``shared``).
 
-    ``space``: the genes; ``surfaces``: the surfaces whose training scenarios score them together.
+    ``space``: the genes; ``surfaces``: the surfaces whose training scenarios score them together;
+    ``constraint``: constrained training stops added to them; ``seed_with_base``: the base
+    controller's values (the hand-set settings) are an individual of the first generation.
     """
 
     space: SearchSpace
     surfaces: tuple[str, ...]
+    constraint: FlatStopConstraint | None = None
+    seed_with_base: bool = False
 
     def __post_init__(self) -> None:
         unknown = [name for name in self.surfaces if name not in DEEP_SLIP]
@@ -276,8 +344,16 @@ def load_tuning_config(path: str | Path | None = None) -> TuningConfig:
 
 
 def _gene_set(section: Mapping, where: str) -> GeneSet:
-    """A gene-set section (``genes``, ``params``, ``bounds``, ``surfaces``) of config/ga.yaml."""
+    """A gene-set section of config/ga.yaml.
+
+    Keys: ``genes``, ``params``, ``bounds``, ``surfaces``, optional ``flat_constraint`` and
+    ``seed_with_base``.
+    """
     try:
+        constraint = section.get('flat_constraint')
+        seed_with_base = section.get('seed_with_base', False)
+        if not isinstance(seed_with_base, bool):
+            raise ConfigError(f'seed_with_base {seed_with_base!r} must be true or false')
         return GeneSet(
             space=SearchSpace(
                 tie_k1_k3=False,
@@ -288,6 +364,14 @@ def _gene_set(section: Mapping, where: str) -> GeneSet:
                 params=dict(section.get('params') or {}),
             ),
             surfaces=tuple(section['surfaces']),
+            constraint=None
+            if constraint is None
+            else FlatStopConstraint(
+                stops=tuple(tuple(float(v) for v in stop) for stop in constraint['stops']),
+                bound_ratio_limit=float(constraint['bound_ratio_limit']),
+                penalty=float(constraint['penalty']),
+            ),
+            seed_with_base=seed_with_base,
         )
     except KeyError as error:
         raise ConfigError(f'{where}: missing key {error}') from None
@@ -342,7 +426,8 @@ class ScenarioScorer:
 
     The supply bound and the ABS-off stop of every scenario are computed once, here; each
     population then runs as one batch of (scenarios x candidates) episodes, every candidate on
-    the same scenarios (common random numbers).
+    the same scenarios (common random numbers). ``constrained`` scenarios (appended after
+    ``scenarios``) also carry the penalty of ``constraint``.
     """
 
     def __init__(
@@ -351,10 +436,16 @@ class ScenarioScorer:
         scenarios: Sequence[Scenario],
         abs_off: ControllerParams,
         settings: FitnessSettings,
+        constraint: FlatStopConstraint | None = None,
+        constrained: Sequence[Scenario] = (),
     ) -> None:
+        if constrained and constraint is None:
+            raise ConfigError('constrained scenarios need their constraint')
         self.runner = runner
-        self.scenarios = tuple(scenarios)
+        self.scenarios = (*scenarios, *constrained)
         self.settings = settings
+        self.constraint = constraint
+        self.constrained = np.arange(len(self.scenarios)) >= len(scenarios)
         self.bound_m = supply_bound(runner, self.scenarios).braking_distance_m
         off = runner.run(self.scenarios, [abs_off])
         self.abs_off_m = off.braking_distance_m
@@ -402,14 +493,28 @@ class ScenarioScorer:
             np.maximum(distance / self.abs_off_m[:, None] - 1.0, 0.0),
         )
         settings = self.settings
+        pitched = kpis[:, :, K_PITCH_OVER] > 0.5
+        lifted = kpis[:, :, K_MAX_REAR_LIFT_M] > settings.rear_lift_limit_m
         return (
             epsilon
             + settings.deep_slip_penalty * deep_fraction
             + settings.abs_off_penalty * longer
-            + settings.pitch_over_penalty * (kpis[:, :, K_PITCH_OVER] > 0.5)
-            + settings.rear_lift_penalty
-            * (kpis[:, :, K_MAX_REAR_LIFT_M] > settings.rear_lift_limit_m)
+            + settings.pitch_over_penalty * pitched
+            + settings.rear_lift_penalty * lifted
+            + (self.constraint.penalty if self.constraint else 0.0)
+            * self.violations(epsilon, pitched | lifted)
         )
+
+    def violations(self, epsilon: np.ndarray, unsafe: np.ndarray) -> np.ndarray:
+        """Which (scenario, candidate) pairs (S, N) break the constraint (none without one).
+
+        A constrained stop breaks it when longer than its bound ratio limit, or ``unsafe``
+        (pitched over or the rear lifted beyond the limit).
+        """
+        if self.constraint is None:
+            return np.zeros_like(epsilon, dtype=bool)
+        over = epsilon > self.constraint.bound_ratio_limit
+        return self.constrained[:, None] & (over | unsafe)
 
     def _deep_time(self, kpis: np.ndarray) -> np.ndarray:
         """Time at deep slip (S, N): below -0.9 on snow and ice, below -0.5 on dry and wet."""
@@ -471,6 +576,19 @@ class ScenarioScorer:
             'rear_lift_over_limit': int(
                 np.count_nonzero(kpis[:, K_MAX_REAR_LIFT_M] > self.settings.rear_lift_limit_m)
             ),
+            'constrained': int(np.count_nonzero(self.constrained)),
+            'constraint_violations': int(
+                np.count_nonzero(
+                    self.violations(
+                        epsilon[:, None],
+                        (kpis[:, K_PITCH_OVER] > 0.5)[:, None]
+                        | (kpis[:, K_MAX_REAR_LIFT_M] > self.settings.rear_lift_limit_m)[:, None],
+                    )
+                )
+            ),
+            'constrained_bound_ratio_worst': float(epsilon[self.constrained].max())
+            if self.constrained.any()
+            else math.nan,
         }
 
 
@@ -484,6 +602,7 @@ class CandidateFitness:
     base_controller : CBM controller settings the genes are written into
     space, fitness : search space and fitness settings
     train : the surface's training scenarios (robust modes)
+    constraint, constrained : constrained training stops and their constraint (robust modes)
     """
 
     def __init__(
@@ -494,6 +613,8 @@ class CandidateFitness:
         space: SearchSpace,
         fitness: FitnessSettings,
         train: Sequence[Scenario] = (),
+        constraint: FlatStopConstraint | None = None,
+        constrained: Sequence[Scenario] = (),
     ) -> None:
         self.runner = runner
         self.space = space
@@ -506,7 +627,9 @@ class CandidateFitness:
         if fitness.robust != 'none':
             if not train:
                 raise ConfigError(f'robust {fitness.robust!r} needs training scenarios')
-            self.scorer = ScenarioScorer(runner, train, abs_off, fitness)
+            self.scorer = ScenarioScorer(
+                runner, train, abs_off, fitness, constraint=constraint, constrained=constrained
+            )
         reference = runner.run([scenario], [abs_off], window_s=self.window_s)
         self.abs_off_distance_m = reference.braking_distance_m
 
@@ -618,12 +741,18 @@ def tune_surface(
     robust = config.fitness.robust != 'none'
     space = config.search
     surfaces = [surface]
+    gene_set = None
     if surface in GENE_SET_SECTIONS:
         gene_set = config.gene_set(surface)
         space, surfaces = gene_set.space, list(gene_set.surfaces)
     else:
         scenario = scenario.with_changes(surface=surface)
     sets = scenario_sets(config.train, config.test, surfaces, scenario) if robust else None
+    constraint = gene_set.constraint if gene_set is not None and sets else None
+    constrained = constraint.scenarios(surfaces, scenario) if constraint else ()
+    leaked = set(constrained) & {s for name in surfaces for s in sets.test[name]} if sets else ()
+    if leaked:
+        raise ConfigError(f'flat_constraint: {len(leaked)} constrained stops are test scenarios')
     fitness = CandidateFitness(
         runner,
         scenario,
@@ -631,6 +760,8 @@ def tune_surface(
         space,
         config.fitness,
         train=[s for name in surfaces for s in sets.train[name]] if sets else (),
+        constraint=constraint,
+        constrained=constrained,
     )
     abs_off = dataclasses.replace(base_controller, kind='none')
     tester = (
@@ -663,7 +794,9 @@ def tune_surface(
             )
 
     algorithm = GeneticAlgorithm(space.lower, space.upper, config.ga)
-    result = algorithm.run(fitness, report)
+    seeded = gene_set is not None and gene_set.seed_with_base
+    initial = space.genes_of(base_controller)[None, :] if seeded else None
+    result = algorithm.run(fitness, report, initial=initial)
     gains = space.gains(result.best_genes)
     best_controller = space.controller(base_controller, result.best_genes)
     best = runner.run([scenario], [best_controller], window_s=fitness.window_s).episode(0)

@@ -345,6 +345,51 @@ def test_timeout_runs_on_simulated_time(cbm_peer):
     peer.wait_status(lambda s: s.fault_code == AbsStatus.FAULT_SENSOR_TIMEOUT)
 
 
+def test_in_lock_step_a_front_sample_waits_for_the_rear_sample_of_its_step(cbm_peer):
+    """Two topics may arrive in either order: a front sample that comes before the rear sample
+    of its step is answered with that rear sample, as the batch runner pairs them."""
+    peer = cbm_peer(use_sim_time=True, rear_wait_s=2.0)
+    rear_publisher = peer.peer.create_publisher(
+        WheelSpeed, 'rear_wheel/speed', qos_profile_sensor_data
+    )
+    assert wait_for_match(peer.executor, rear_publisher)
+    count = 60
+    front_radps = decelerating_trace(count, decel_mps2=40.0)  # the front wheel runs away
+    rear_radps = decelerating_trace(count, decel_mps2=8.0)  # the rear rolls with the bike
+    settings = load_controller_settings()
+    same_step, previous_step = (Controller(settings.controller_params('cbm')) for _ in range(2))
+
+    def sample(step, value):
+        message = WheelSpeed(step=step, wheel_speed_radps=value, valid=True)
+        message.header.stamp = seconds_stamp(step * PERIOD_S)
+        message.header.frame_id = 'front_wheel'
+        return message
+
+    for k in range(count):
+        expected = same_step.step(
+            k * PERIOD_S, wheel_sample(front_radps[k]), wheel_sample(rear_radps[k])
+        )
+        previous_step.step(
+            k * PERIOD_S, wheel_sample(front_radps[k]), wheel_sample(rear_radps[max(k - 1, 0)])
+        )
+        answered = len(peer.commands)
+        peer.publisher.publish(sample(k, front_radps[k]))  # the front first, then its rear
+        rear_publisher.publish(sample(k, rear_radps[k]))
+        assert spin_until(peer.executor, lambda n=answered: len(peer.commands) > n, REPLY_TIMEOUT_S)
+        assert peer.commands[-1].step == k and peer.commands[-1].command == expected
+    assert peer.node.controller.rear_reference
+    assert peer.node.controller.reference_speed_mps == same_step.reference_speed_mps
+    # what pairing with the previous step's rear would have given: the test tells them apart
+    assert previous_step.reference_speed_mps != same_step.reference_speed_mps
+    # a rear sample that does not come: the front is answered after rear_wait_s (wall clock)
+    answered = len(peer.commands)
+    peer.publisher.publish(sample(count, front_radps[-1]))
+    spin_until(peer.executor, lambda: False, 0.3)
+    assert len(peer.commands) == answered
+    assert spin_until(peer.executor, lambda: len(peer.commands) > answered, 10.0)
+    assert peer.commands[-1].step == count
+
+
 @pytest.mark.parametrize(
     ('name', 'value', 'message'),
     [

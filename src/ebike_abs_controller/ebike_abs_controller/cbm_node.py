@@ -4,9 +4,12 @@ Topics (names relative to the node's namespace, except ``/diagnostics``):
 
 * subscribes ``wheel/speed`` (ebike_abs_msgs/WheelSpeed, sensor-data QoS) and, optionally,
   ``rear_wheel/speed`` (same type and QoS): each front sample is paired with the newest rear
-  sample whose step is at most its own (the rear is published first in lock-step); without a
-  rear sample for ``rear_timeout_s`` the node runs front-only and says so
-  (``AbsStatus.rear_reference`` false);
+  sample whose step is at most its own; without a rear sample for ``rear_timeout_s`` the node
+  runs front-only and says so (``AbsStatus.rear_reference`` false). In lock-step
+  (``use_sim_time``) the rear of a step is published before its front, but two topics may
+  arrive in either order: a front sample whose rear is still on its way (the newest rear is one
+  step older) waits for it, at most ``rear_wait_s`` of wall-clock time, so every step pairs with
+  its own rear sample as in the batch runner;
 * publishes ``abs/valve_command`` (ebike_abs_msgs/ValveCommand, reliable, depth 10) for *every*
   sample, with the sample's ``header`` (stamp, frame) and ``step``: the plant's lock-step
   handshake matches commands to samples by them;
@@ -74,6 +77,7 @@ from typing import Any
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import ParameterDescriptor, ParameterType, SetParametersResult
+from rclpy.clock import Clock, ClockType
 from rclpy.exceptions import (
     InvalidParameterTypeException,
     InvalidParameterValueException,
@@ -167,6 +171,7 @@ DESCRIPTIONS = {
     'lift_off_rear_drop_mps2': 'rear wheel decelerating this much less than the bike: lifting',
     'lift_off_release_s': 'release after a rear-wheel lift cue, s',
     'rear_timeout_s': 'no rear sample for this long: front-only (rear absent), s',
+    'rear_wait_s': 'lock-step: wall-clock wait of a front sample for the rear of its step, s',
     'tyre_table_file': "tyre coefficient YAML ('' = installed config/tyres.yaml)",
     'k1_mps2': 'P1/P3 threshold -omega_dot R > k1, m/s^2 (unset: from the gain table)',
     'k3_mps2': 'R3 threshold omega_dot R > k3, m/s^2 (unset: from the gain table)',
@@ -875,17 +880,24 @@ class CbmNode(AbsControllerNode):
     """
 
     def __init__(self, **node_options: Any) -> None:
-        rear_timeout = ParameterSpec(
-            'rear_timeout_s',
-            float(load_ros_parameters().get('rear_timeout_s', 0.05)),
-            DESCRIPTIONS['rear_timeout_s'],
-            0.001,
-            10.0,
-        )
-        super().__init__(NODE_NAME, CBM_SETTINGS, [rear_timeout], **node_options)
+        defaults = load_ros_parameters()
+        rear_specs = [
+            ParameterSpec(name, float(defaults.get(name, default)), DESCRIPTIONS[name], 0.001, 10.0)
+            for name, default in (('rear_timeout_s', 0.05), ('rear_wait_s', 0.02))
+        ]
+        super().__init__(NODE_NAME, CBM_SETTINGS, rear_specs, **node_options)
         # the newest rear samples: (step, arrival time on the node clock, (1,) sample array)
         self._rear_samples: deque[tuple[int, float, np.ndarray]] = deque(maxlen=REAR_BUFFER)
         self._rear_present = False
+        # lock-step: the front sample waiting for its rear (header, step, since: monotonic s)
+        self._waiting_front: tuple[Header, int, float] | None = None
+        self._waits_for_rear = bool(self.get_parameter('use_sim_time').value)
+        if self._waits_for_rear:
+            self.create_timer(
+                float(self.get_parameter('rear_wait_s').value) / 4.0,
+                self._answer_overdue_front,
+                clock=Clock(clock_type=ClockType.STEADY_TIME),
+            )
         self.create_subscription(
             WheelSpeed, 'wheel/speed', self._on_wheel_speed, qos_profile_sensor_data
         )
@@ -897,6 +909,24 @@ class CbmNode(AbsControllerNode):
         rear = wheel_sample(0.0, valid=False)
         sample_from_message(sample, rear)
         self._rear_samples.append((int(sample.step), self._now_s(), rear))
+        waiting = self._waiting_front
+        if waiting is not None and waiting[1] == int(sample.step):
+            self._waiting_front = None
+            self._answer(waiting[0], waiting[1], self._front_sample, math.nan, rear)
+
+    def _answer_waiting_front(self) -> None:
+        """Answer the front sample still waiting for its rear, with the newest older rear."""
+        header, step, _ = self._waiting_front
+        self._waiting_front = None
+        self._answer(header, step, self._front_sample, math.nan, self._rear_for(step))
+
+    def _answer_overdue_front(self) -> None:
+        """Steady-clock timer (lock-step only): the rear of a step did not come in rear_wait_s."""
+        if self._waiting_front is not None and (
+            time.monotonic() - self._waiting_front[2]
+            >= float(self.get_parameter('rear_wait_s').value)
+        ):
+            self._answer_waiting_front()
 
     def _rear_for(self, step: int) -> np.ndarray | None:
         """The rear sample paired with front step ``step``, or None (absent or stale).
@@ -925,9 +955,17 @@ class CbmNode(AbsControllerNode):
         return chosen
 
     def _on_wheel_speed(self, sample: WheelSpeed) -> None:
+        step = int(sample.step)
+        if self._waiting_front is not None:
+            if self._waiting_front[1] == step:
+                return  # a retransmission of the sample that waits for its rear
+            self._answer_waiting_front()  # a newer front came first: answer the old one now
         sample_from_message(sample, self._front_sample)
-        rear = self._rear_for(int(sample.step))
-        self._answer(sample.header, sample.step, self._front_sample, math.nan, rear)
+        rear = self._rear_for(step)
+        if self._waits_for_rear and rear is not None and self._rear_samples[-1][0] == step - 1:
+            self._waiting_front = (sample.header, step, time.monotonic())
+            return
+        self._answer(sample.header, step, self._front_sample, math.nan, rear)
 
 
 def fault_name(code: int) -> str:

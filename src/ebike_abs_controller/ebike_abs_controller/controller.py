@@ -184,6 +184,7 @@ NODE_SETTINGS = (
     'status_rate_hz',
     'use_sim_time',
     'rear_timeout_s',
+    'rear_wait_s',
     *(field.name for field in dataclasses.fields(DeadlineSettings)),
     *(field.name for field in dataclasses.fields(HotPathSettings)),
 )

@@ -77,11 +77,16 @@
     # limit g (1 - lambda) L / h_G = 7.35 m/s^2: HOLD at hold_fraction of it, RELEASE at
     # release_fraction; a rear wheel decelerating rear_drop_mps2 less than the bike near the
     # limit (lifting) releases for release_s. false: no limit (expert mode)
+    # The four thresholds: tuned by the GA, `tune --surfaces lift_off --seed 0 --population 24
+    # --generations 12` (config/ga.yaml lift_off, with issue 11's flat stops as constrained
+    # training stops); test-split fitness 6.013 against 6.283 of the hand-set 0.85, 1.0, 4.0,
+    # 0.03, flat acceptance 1.025-1.047 x the pitch-safe bound (README "The lift-off thresholds
+    # through the GA")
     lift_off_protection: true
-    lift_off_hold_fraction: 0.85       # 0.9 pitches over in the two-wheel model (flat, dry, 70 bar)
-    lift_off_release_fraction: 1.0
-    lift_off_rear_drop_mps2: 4.0
-    lift_off_release_s: 0.03
+    lift_off_hold_fraction: 0.8332
+    lift_off_release_fraction: 1.0142
+    lift_off_rear_drop_mps2: 7.4967
+    lift_off_release_s: 0.0466
     # reference controllers (reference_controller node, batch runner's bangbang/oracle; they read
     # the plant's true slip, simulation only)
     tyre_table_file: ''               # '' = installed config/tyres.yaml (oracle: the force peak)

@@ -65,13 +65,14 @@ lift_off:
     lift_off_release_fraction: [0.7, 1.3]
     lift_off_rear_drop_mps2: [0.5, 10.0]
     lift_off_release_s: [0.005, 0.1]
-  seed_with_base: true              # the hand-set thresholds (config/cbm.params.yaml) are an
-                                    # individual of the first generation
+  seed_with_base: true              # the thresholds of config/cbm.params.yaml (the hand-set
+                                    # ones, until a run was shipped) are an individual of the
+                                    # first generation
   # issue 11's flat acceptance as constrained training stops (the flat road is a training road,
   # as in bench/acceptance_bike.py; the test split is unchanged): each stop on the flat road, lever
   # step, on dry and wet, scored like the other training scenarios, plus `penalty` when it is
   # longer than bound_ratio_limit x its pitch-safe supply bound, pitches over or lifts the rear
-  # more than fitness.rear_lift_limit_m. 50: after the CVaR (worst 5 of 24 per surface) and the
+  # more than fitness.rear_lift_limit_m. 50: after the CVaR (worst 5 of 22 per surface) and the
   # mean over the 2 surfaces one broken stop adds ~5 to the fitness, more than the ~2.4 the
   # unconstrained runs gained over the hand-set thresholds.
   flat_constraint:

@@ -368,19 +368,37 @@ def test_safety_net_releases_a_slow_slide_into_lock():
 
 def test_lift_off_protection_holds_and_releases_at_the_pitch_limit():
     limit = 9.8 * 0.625 * 1.2 / 1.0
-    hold_fraction = bike_settings().lift_off_hold_fraction
+    settings = bike_settings()
+    hold_fraction, release_fraction = (
+        settings.lift_off_hold_fraction,
+        settings.lift_off_release_fraction,
+    )
+    assert 1.0 < release_fraction < 1.05
     decels = np.concatenate([np.linspace(0.0, 1.05 * limit, 300), np.full(50, 1.05 * limit)])
     out = supervisor_run(np.full(350, -0.02), decels, -decels)
     commands = np.array([c for c, _ in out])
     hold_from = int(np.argmax(decels >= hold_fraction * limit))
-    release_from = int(np.argmax(decels >= limit))
+    release_from = int(np.argmax(decels >= release_fraction * limit))
     assert np.all(commands[:hold_from] == COMMAND_APPLY)
     assert np.all(commands[hold_from:release_from] == COMMAND_HOLD)
     assert np.all(commands[release_from:] == COMMAND_RELEASE)
     assert out[release_from][1] == CAUSE_LIFT_OFF
-    # a rear wheel that stops decelerating with the bike near the limit: lifting, released
-    lifted = supervisor_run(np.full(10, -0.02), np.full(10, 0.95 * limit), np.zeros(10))
+    # a rear wheel that stops decelerating with the bike near the limit: lifting, released once
+    # it decelerates rear_drop_mps2 less than the bike (4 m/s^2, the hand-set value)
+    lifted = supervisor_run(
+        np.full(10, -0.02), np.full(10, 0.95 * limit), np.zeros(10), lift_off_rear_drop_mps2=4.0
+    )
     assert lifted[0] == (COMMAND_RELEASE, CAUSE_LIFT_OFF)
+    # the GA's rear drop (config/cbm.params.yaml, 7.50 m/s^2) exceeds the pitch limit: the rear
+    # cue no longer releases below the limit, it extends a release the limit began
+    assert settings.lift_off_rear_drop_mps2 > limit
+    shipped = supervisor_run(np.full(10, -0.02), np.full(10, 0.95 * limit), np.zeros(10))
+    assert shipped[0] == (COMMAND_HOLD, CAUSE_NONE)
+    above = release_fraction * limit + 0.5
+    ended = supervisor_run(
+        np.full(20, -0.02), np.r_[np.full(10, above), np.full(10, 0.95 * limit)], np.zeros(20)
+    )
+    assert ended[10] == (COMMAND_RELEASE, CAUSE_LIFT_OFF)  # the rear did not follow: still lifting
     expert = supervisor_run(np.full(350, -0.02), decels, -decels, lift_off_protection=False)
     assert all(result == (COMMAND_APPLY, CAUSE_NONE) for result in expert)
 

@@ -3,8 +3,9 @@
 Closed loop on the batch runner: tone wheels on both wheels, the surface not given (``surface:
 auto``, the defaults of ``config/cbm.params.yaml``), 25 -> 8 km/h, 70 bar step; the single-wheel
 model with ``lift_off_protection: false``, the setting issue 9 states its targets in. Neither the
-flat road (no tuning run trains on it: the GA's training classes are A-C) nor the class A seeds
-100-104 (``bench/acceptance_bike.py``'s held-out roads) were tuned on.
+flat road (no tuning run of the settings used here trains on it: the GA's training classes are
+A-C; only the lift-off thresholds, off here, were tuned with issue 11's flat stops) nor the class
+A seeds 100-104 (``bench/acceptance_bike.py``'s held-out roads) were tuned on.
 """
 
 import numpy as np

@@ -55,15 +55,16 @@ def test_tune_lift_off_changes_the_thresholds_within_bounds_and_they_load(
     values = written['/**']['ros__parameters']
     assert tuple(values) == LIFT_OFF_GENES
     bounds = load_tuning_config(config).gene_set(tuning.LIFT_OFF).space.bounds
-    hand_set = load_controller_settings()
+    configured = load_controller_settings()
     for name, value in values.items():
         low, high = bounds[name]
         assert low <= value <= high
-    # the hand-set thresholds are the first individual (seed_with_base); the file holds the best
+    # config/cbm.params.yaml's thresholds are the first individual (seed_with_base); the file
+    # holds the best
     (history,) = json.loads((out / 'ga_history.json').read_text())
     assert tuple(history['gene_names']) == LIFT_OFF_GENES
     first, last = history['generations'][0], history['generations'][-1]
-    assert first['population'][0] == [getattr(hand_set, name) for name in LIFT_OFF_GENES]
+    assert first['population'][0] == [getattr(configured, name) for name in LIFT_OFF_GENES]
     assert last['best_fitness_so_far'] <= first['fitness'][0]
     best = dict(zip(LIFT_OFF_GENES, last['best_genes_so_far'], strict=True))
     assert values == {name: round(value, 4) for name, value in best.items()}
@@ -133,8 +134,15 @@ def test_a_rear_wheel_lifted_beyond_5_cm_is_penalised_a_pitch_over_too():
     np.testing.assert_allclose(scores - unpenalised, [0.0, fitness.rear_lift_penalty])
 
 
-# thresholds of an unconstrained GA run (README, "hold in [0.5, 1]"): 1.066 x the bound on the
-# dry 25 km/h 70 bar flat stop, where the hand-set ones stop within 1.018 x
+# the hand-set thresholds (before the constrained GA's were shipped) stop the dry 25 km/h 70 bar
+# flat stop within 1.018 x its bound, those of an unconstrained GA run (README, "hold in [0.5, 1]")
+# at 1.066 x
+HAND_SET = {
+    'lift_off_hold_fraction': 0.85,
+    'lift_off_release_fraction': 1.0,
+    'lift_off_rear_drop_mps2': 4.0,
+    'lift_off_release_s': 0.03,
+}
 UNCONSTRAINED_GA = {
     'lift_off_hold_fraction': 0.7591,
     'lift_off_release_fraction': 1.1056,
@@ -189,7 +197,7 @@ def test_the_constraint_penalty_fires_on_a_flat_stop_beyond_1_05_x_its_bound_onl
     constraint = config.gene_set(tuning.LIFT_OFF).constraint
     base = runner.model.simulation.default_scenario
     (dry_25_70,) = FlatStopConstraint(stops=((25.0, 70.0),)).scenarios(['dry'], base)
-    hand_set = load_controller_settings().controller_params('cbm')
+    hand_set = load_controller_settings(**HAND_SET).controller_params('cbm')
     slower = load_controller_settings(**UNCONSTRAINED_GA).controller_params('cbm')
     off = dataclasses.replace(hand_set, kind='none')
     scorer = ScenarioScorer(
@@ -216,13 +224,13 @@ def test_constrained_stops_need_their_constraint():
         ScenarioScorer(runner, [], off, load_tuning_config().fitness, constrained=[base])
 
 
-def test_the_ga_starts_from_the_hand_set_thresholds_and_keeps_its_draws():
+def test_the_ga_starts_from_the_configured_thresholds_and_keeps_its_draws():
     space = load_tuning_config().gene_set(tuning.LIFT_OFF).space
     base = load_controller_settings().controller_params('cbm')
-    hand_set = space.genes_of(base)
+    configured = space.genes_of(base)
     settings = load_controller_settings()
-    np.testing.assert_array_equal(hand_set, [getattr(settings, n) for n in LIFT_OFF_GENES])
-    assert space.controller(base, hand_set) == base
+    np.testing.assert_array_equal(configured, [getattr(settings, n) for n in LIFT_OFF_GENES])
+    assert space.controller(base, configured) == base
     ga = load_tuning_config().ga
     ga = dataclasses.replace(ga, population_size=6, generations=1, elite_count=1)
     seen = []
@@ -231,12 +239,12 @@ def test_the_ga_starts_from_the_hand_set_thresholds_and_keeps_its_draws():
         seen.append(population)
         return np.zeros(population.shape[0])
 
-    GeneticAlgorithm(space.lower, space.upper, ga).run(record, initial=hand_set[None, :])
+    GeneticAlgorithm(space.lower, space.upper, ga).run(record, initial=configured[None, :])
     GeneticAlgorithm(space.lower, space.upper, ga).run(record)
     seeded, drawn = seen
-    np.testing.assert_array_equal(seeded[0], hand_set)
+    np.testing.assert_array_equal(seeded[0], configured)
     np.testing.assert_array_equal(seeded[1:], drawn[1:])
-    outside = hand_set.copy()
+    outside = configured.copy()
     outside[0] = space.upper[0] + 1.0
     with pytest.raises(ValueError, match='outside its bounds'):
         GeneticAlgorithm(space.lower, space.upper, ga).run(record, initial=outside[None, :])

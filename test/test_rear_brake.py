@@ -330,7 +330,8 @@ def lift_off_commands(decel_mps2, rear_ok, rear_departed):
 
 
 def test_a_departed_rear_wheel_keeps_the_deceleration_limit_of_the_lift_off_protection():
-    # the limit 7.35 m/s^2: hold from 0.85 of it, release from 1.0 (config/cbm.params.yaml)
+    # the limit 7.35 m/s^2: hold from lift_off_hold_fraction (0.833) of it, release from
+    # lift_off_release_fraction (1.014; config/cbm.params.yaml)
     assert lift_off_commands(7.5, False, True) == (COMMAND_RELEASE, CAUSE_LIFT_OFF)
     assert lift_off_commands(6.5, False, True) == (COMMAND_HOLD, CAUSE_NONE)
     assert lift_off_commands(5.0, False, True) == (COMMAND_APPLY, CAUSE_NONE)

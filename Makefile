@@ -20,6 +20,9 @@ LINT_PATHS := $(wildcard src test bench)
 
 DEMO_ARGS ?=
 PYTEST_ARGS ?=
+# pytest-xdist workers (0: one process); a worker takes whole test files, so a module's fixtures
+# (a recorded episode, a braking_test run) are made once
+TEST_WORKERS ?= 2
 
 .PHONY: demo test setup build lint format bench shell clean distclean
 
@@ -47,7 +50,7 @@ demo: build
 
 # pytest's exit code is make's: any failure, and "no tests collected" (5), fail the run
 test: build
-	$(SOURCE_WS) && python -m pytest $(PYTEST_ARGS)
+	$(SOURCE_WS) && python -m pytest -n $(TEST_WORKERS) --dist loadfile $(PYTEST_ARGS)
 
 lint: $(VENV)/.requirements.sha256
 	$(SOURCE_VENV) && ruff check $(LINT_PATHS) && ruff format --check $(LINT_PATHS)

@@ -1,8 +1,9 @@
 """Shared pytest set-up of the ebike-abs tests (launch-free, real rclpy).
 
 DDS stays on this machine: ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST is forced here, at import, before
-any test or plugin initialises rclpy. Each test run also gets a ROS domain of its own (unless
-ROS_DOMAIN_ID is set already), so tests do not hear a demo or another run on the same host.
+any test or plugin initialises rclpy. Each test run, and each pytest-xdist worker of it, also
+gets a ROS domain of its own (unless ROS_DOMAIN_ID is set already), so tests do not hear a demo,
+another run or the other worker on the same host.
 
 Fixtures for other test modules:
 
@@ -18,7 +19,25 @@ Helpers such as ``spin_until(executor, predicate, timeout_s)`` live in ``ros_hel
 import os
 
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
-os.environ.setdefault('ROS_DOMAIN_ID', str(1 + os.getpid() % 100))
+
+
+_CHOSEN_ENV = 'EBIKE_ABS_TEST_ROS_DOMAIN_ID'  # the domain this file chose
+
+
+def _domain_id() -> int:
+    """A ROS domain of this test run's own: per pytest-xdist worker, else per process (1-100)."""
+    worker = os.environ.get('PYTEST_XDIST_WORKER')  # gw0, gw1, ... in a pytest-xdist worker
+    if worker is None:
+        return 1 + os.getpid() % 100
+    workers = int(os.environ['PYTEST_XDIST_WORKER_COUNT'])
+    run = int(os.environ['PYTEST_XDIST_TESTRUNUID'][:8], 16)  # the same in every worker
+    return 1 + (run % (100 // workers)) * workers + int(worker.removeprefix('gw'))
+
+
+# a domain chosen here is marked: pytest-xdist workers inherit the main process's environment,
+# and must choose their own instead of sharing its domain (a ROS_DOMAIN_ID of the user is kept)
+if os.environ.get('ROS_DOMAIN_ID') in (None, os.environ.get(_CHOSEN_ENV)):
+    os.environ['ROS_DOMAIN_ID'] = os.environ[_CHOSEN_ENV] = str(_domain_id())
 
 from pathlib import Path  # noqa: E402
 
@@ -89,8 +108,10 @@ def pytest_collection_finish(session: pytest.Session) -> None:
 
     test_bike_workspace.py and test_executables.py build workspaces with colcon (minutes, in
     processes of their own): they start now and overlap the tests before them instead of adding
-    to them.
+    to them. Under pytest-xdist the other worker's tests overlap them instead.
     """
+    if os.environ.get('PYTEST_XDIST_WORKER') is not None:
+        return  # every worker collects every test: the fixtures start the builds where they run
     modules = {item.module for item in session.items if getattr(item, 'module', None)}
     for module in sorted(modules, key=lambda module: module.__name__):
         start = getattr(module, 'start_background_build', None)

@@ -39,6 +39,8 @@ def _domain_id() -> int:
 if os.environ.get('ROS_DOMAIN_ID') in (None, os.environ.get(_CHOSEN_ENV)):
     os.environ['ROS_DOMAIN_ID'] = os.environ[_CHOSEN_ENV] = str(_domain_id())
 
+import subprocess  # noqa: E402
+import sys  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import pytest  # noqa: E402
@@ -48,6 +50,7 @@ from rclpy.node import Node  # noqa: E402
 from ros_helpers import private_context  # noqa: E402
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
+WARM_UP_TIMEOUT_S = 900.0
 
 
 @pytest.fixture(scope='session')
@@ -101,6 +104,33 @@ def quick_ga_config(repo_root, tmp_path) -> Path:
     path = tmp_path / 'ga.quick.yaml'
     path.write_text(yaml.safe_dump(data))
     return path
+
+
+def pytest_sessionstart(session: pytest.Session) -> None:
+    """Under pytest-xdist, compile the numba kernels once before the workers start.
+
+    ``numba_warm_up.py``'s two sets run side by side (one per core); without this, with an empty
+    cache, both workers compile the same kernels, each for itself, when their tests first need
+    them. A warm-up that fails is reported and the tests go on (they compile what they need).
+    """
+    if os.environ.get('PYTEST_XDIST_WORKER') is not None or not session.config.getoption(
+        'numprocesses', None
+    ):
+        return
+    script = Path(__file__).with_name('numba_warm_up.py')
+    processes = {
+        name: subprocess.Popen(
+            [sys.executable, str(script), name],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        for name in ('batch', 'nodes')
+    }
+    for name, process in processes.items():
+        output, _ = process.communicate(timeout=WARM_UP_TIMEOUT_S)
+        if process.returncode != 0:
+            print(f'numba warm-up {name!r} failed ({process.returncode}):\n{output[-2000:]}')
 
 
 def pytest_collection_finish(session: pytest.Session) -> None:

@@ -287,15 +287,7 @@ def run(args: argparse.Namespace) -> dict[str, object]:
             write_settings(
                 output / SETTINGS_FILES[r.surface], r, produced_by, config.gene_set(r.surface)
             )
-    history = [
-        history_record(
-            r,
-            config.gene_set(r.surface).space.gene_names
-            if r.surface in GENE_SET_SECTIONS
-            else config.search.gene_names,
-        )
-        for r in results
-    ]
+    history = [history_record(r, config.search_space(r.surface).gene_names) for r in results]
     (output / HISTORY_FILE).write_text(json.dumps(history, indent=1))
     summary: dict[str, object] = {
         'elapsed_s': time.perf_counter() - started,

@@ -303,6 +303,10 @@ class TuningConfig:
             )
         return self.gene_sets[section]
 
+    def search_space(self, target: str) -> SearchSpace:
+        """The genes tuned as ``target``: a gene set's (:meth:`gene_set`), else a surface's."""
+        return self.gene_set(target).space if target in GENE_SET_SECTIONS else self.search
+
 
 def load_tuning_config(path: str | Path | None = None) -> TuningConfig:
     """Load :class:`TuningConfig` (default: the installed ``config/ga.yaml``)."""
@@ -739,12 +743,12 @@ def tune_surface(
     """
     started = time.perf_counter()
     robust = config.fitness.robust != 'none'
-    space = config.search
+    space = config.search_space(surface)
     surfaces = [surface]
     gene_set = None
     if surface in GENE_SET_SECTIONS:
         gene_set = config.gene_set(surface)
-        space, surfaces = gene_set.space, list(gene_set.surfaces)
+        surfaces = list(gene_set.surfaces)
     else:
         scenario = scenario.with_changes(surface=surface)
     sets = scenario_sets(config.train, config.test, surfaces, scenario) if robust else None

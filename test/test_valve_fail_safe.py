@@ -260,17 +260,16 @@ def test_killing_the_controller_during_a_release_restores_rider_braking(
         )
         assert fail_safe_s - killed_s <= KILL_TO_FAIL_SAFE_S
 
-        # the plant, fed the de-energised valves, builds pressure again. Judged on its states
-        # from the first one with those valves on, not at a fixed stamp after the fail-safe: a
-        # plant catching up after a stall of a loaded VM runs its periods back to back before it
-        # reads the fail-safe ValveState (seen on CI: 59 ms of stamps behind the wall clock)
+        # the plant, fed the de-energised valves, builds pressure again. Judged on its states in
+        # the order they arrived, not on stamps: a plant catching up after a stall of a loaded VM
+        # runs its periods back to back, its stamps behind the wall clock and the actuator's (seen
+        # on CI: the fail-safe stamp 315 ms before the kill). The controller never commands APPLY
+        # after its RELEASE, so only the fail-safe closes the release valve in the plant again.
         def rider_braking() -> list[PlantState]:
-            later = [s for s in plant_states if stamp_seconds(s.header.stamp) > fail_safe_s]
-            first = next(
-                (k for k, s in enumerate(later) if s.hold_valve_open and not s.release_valve_open),
-                None,
-            )
-            return [] if first is None else later[first:]
+            releasing = [k for k, s in enumerate(plant_states) if s.release_valve_open]
+            after = [] if not releasing else plant_states[releasing[-1] + 1 :]
+            first = next((k for k, s in enumerate(after) if s.hold_valve_open), None)
+            return [] if first is None else after[first:]  # from the hold valve's opening delay
 
         def pressure_built() -> bool:
             braking = rider_braking()
@@ -278,10 +277,22 @@ def test_killing_the_controller_during_a_release_restores_rider_braking(
                 braking[-1].caliper_pressure_bar > braking[0].caliper_pressure_bar + 2.0
             )
 
-        assert spin_until(ros_executor, pressure_built, REPLY_TIMEOUT_S), 'no pressure rise'
-        before = [s for s in plant_states if stamp_seconds(s.header.stamp) <= fail_safe_s]
-        assert before[-1].release_valve_open  # still releasing at the fail-safe
+        def history() -> str:  # the plant's valves and pressure, one run per change of valves
+            runs: list[list] = []
+            for s in plant_states:
+                valves = (s.hold_valve_open, s.release_valve_open)
+                if not runs or runs[-1][0] != valves:
+                    runs.append([valves, 0, s.caliper_pressure_bar])
+                runs[-1][1] += 1
+            return '; '.join(f'hold/release {v}: {n} states from {p:.1f} bar' for v, n, p in runs)
+
+        assert any(s.release_valve_open for s in plant_states), 'the plant never released'
+        assert spin_until(ros_executor, pressure_built, REPLY_TIMEOUT_S), (
+            f'no pressure rise: {history()}'
+        )
         # once applied, the de-energised valves stay: nothing commands them any more
-        assert all(s.hold_valve_open and not s.release_valve_open for s in rider_braking())
+        assert all(s.hold_valve_open and not s.release_valve_open for s in rider_braking()), (
+            history()
+        )
     finally:
         stop(processes)

@@ -14,6 +14,10 @@ Four settings, each with the node's hot-path measures off and on, printed side b
   stamping driver) and the plant's late periods (a state more than 1.5 periods after the one
   before; ``steps held`` = periods advanced / wall time).
 
+The floor: the same two settings with bare rclpy nodes (``bench/bare_graph.py``: the same
+messages, QoS and executor, nothing else in the callbacks), run last. Where the bare nodes miss a
+target, no rclpy node in that layout meets it on this machine.
+
 Hot path on: garbage collector frozen and collected once a second (``gc_collect_period_s: 1``),
 ``cbm`` pinned to CPU 1 (``cpu_affinity: '1'``) and, in the bike runs, the simulation processes to
 CPU 0. Hot path off: CPython's automatic collector, no pinning. ``realtime_priority`` (SCHED_FIFO)
@@ -58,6 +62,7 @@ WINDOW_SAMPLES = 20000  # the node's window covers a whole run
 WHEEL_SPEED_RADPS = 19.7  # 25 km/h, steady: the CBM stays in APPLY
 CBM_CPU, SIMULATION_CPU = 1, 0
 START_TIMEOUT_S = 120.0
+BARE_GRAPH = Path(__file__).with_name('bare_graph.py')  # the same graph with bare rclpy nodes
 
 
 @dataclass(frozen=True)
@@ -188,21 +193,34 @@ def node_row(diagnostics: dict[str, str]) -> dict[str, float]:
     }
 
 
-def run_idle(hot_path: HotPath, run: int) -> tuple[dict, dict]:
-    """(round trip seen here, the node's own) statistics of IDLE_SAMPLES samples."""
+def run_idle(hot_path: HotPath | None, run: int) -> tuple[dict, dict | str]:
+    """(round trip seen here, the node's own) statistics of IDLE_SAMPLES samples; ``hot_path``
+    None: a bare rclpy controller (bare_graph.py) instead of cbm, its own line as it prints it."""
     namespace = f'/latency_{os.getpid()}_{run}'
     logs = tempfile.TemporaryDirectory()
-    process = start_cbm(namespace, hot_path, Path(logs.name) / 'cbm.log')
+    log = Path(logs.name) / 'controller.log'
+    if hot_path is None:
+        with log.open('w') as output:
+            process = subprocess.Popen(
+                [sys.executable, str(BARE_GRAPH), 'controller', '--realtime-s=1',
+                 '--ros-args', '-r', f'__ns:={namespace}'],
+                stdout=output,
+            )  # fmt: skip
+    else:
+        process = start_cbm(namespace, hot_path, log)
     context = Context()
     rclpy.init(context=context)
     probe = Probe(context, namespace)
     try:
         publisher = probe.node.create_publisher(WheelSpeed, 'wheel/speed', qos_profile_sensor_data)
         probe.spin_until(
-            lambda: publisher.get_subscription_count() > 0 and probe.diagnostics,
+            lambda: (
+                publisher.get_subscription_count() > 0 and (hot_path is None or probe.diagnostics)
+            ),
             START_TIMEOUT_S,
-            'the cbm process did not come up',
+            'the controller process did not come up',
         )
+        time.sleep(0.5 if hot_path is None else 0.0)  # matched both ways
         sent: dict[int, float] = {}
         next_send = time.perf_counter()
         total = IDLE_SAMPLES + WARM_UP
@@ -214,11 +232,14 @@ def run_idle(hot_path: HotPath, run: int) -> tuple[dict, dict]:
             sent[step] = time.perf_counter()
             publisher.publish(message)
             next_send += PERIOD_S
-        probe.spin_until(
-            lambda: probe.diagnostics.get('last_step') == str(total - 1),
-            10.0,
-            'no diagnostics of the last sample',
-        )
+        if hot_path is None:
+            probe.spin_until(lambda: total - 1 in probe.received, 10.0, 'no last command')
+        else:
+            probe.spin_until(
+                lambda: probe.diagnostics.get('last_step') == str(total - 1),
+                10.0,
+                'no diagnostics of the last sample',
+            )
         steps = [s for s in range(WARM_UP, total) if s in probe.received]
         round_trip_us = np.array([probe.received[s] - sent[s] for s in steps]) * 1e6
         seen = {
@@ -229,6 +250,9 @@ def run_idle(hot_path: HotPath, run: int) -> tuple[dict, dict]:
             'samples': IDLE_SAMPLES,
             'lost': IDLE_SAMPLES - len(steps),
         }
+        if hot_path is None:
+            stop([process])
+            return seen, log.read_text().strip()
         return seen, node_row(probe.diagnostics)
     finally:
         probe.close()
@@ -302,6 +326,37 @@ def plant_periods(states: list[tuple[int, float]]) -> dict:
     }
 
 
+def run_bare_bike(run: int) -> tuple[str, str]:
+    """(the bare controller's latency line, the bare plant's periods line) of the bike layout
+    with bare rclpy nodes (bare_graph.py, realtime mode, four processes, hot path off)."""
+    namespace = f'/bare_latency_{os.getpid()}_{run}'
+    remaps = [f'--realtime-s={BIKE_DURATION_S}', '--ros-args', '-r', f'__ns:={namespace}']
+    logs = tempfile.TemporaryDirectory()
+    controller_log = Path(logs.name) / 'controller.log'
+    with controller_log.open('w') as output:
+        controller = subprocess.Popen(
+            [sys.executable, str(BARE_GRAPH), 'controller', *remaps], stdout=output
+        )
+    others = [
+        subprocess.Popen(
+            [sys.executable, str(BARE_GRAPH), role, *remaps], stdout=subprocess.DEVNULL
+        )
+        for role in ('sensor', 'actuator')
+    ]
+    try:
+        plant = subprocess.run(
+            [sys.executable, str(BARE_GRAPH), 'plant', *remaps],
+            capture_output=True, text=True, timeout=BIKE_DURATION_S + START_TIMEOUT_S,
+        )  # fmt: skip
+        if plant.returncode != 0:
+            raise RuntimeError(f'bare realtime plant failed:\n{plant.stdout}{plant.stderr}')
+        stop([controller, *others])
+        return controller_log.read_text().strip(), plant.stdout.strip()
+    finally:
+        stop([controller, *others])
+        logs.cleanup()
+
+
 def line(label: str, row: dict) -> str:
     return (
         f'  {label:<44} p50 {row["p50"]:6.0f} us  p99 {row["p99"]:6.0f} us  '
@@ -329,6 +384,10 @@ def main() -> None:
         print(line(f'hot path {variant.name}, node (stamp->cmd)', own))
         if seen['lost']:
             print(f'    ({seen["lost"]} samples unanswered)')
+    seen, own = run_idle(None, run)
+    run += 1
+    print(line('bare rclpy controller, round trip here', seen))
+    print(f'  {"bare rclpy controller, node (stamp->cmd)":<44} {own}')
     print(f'bike: realtime ice stop, {BIKE_DURATION_S:.0f} s, plant + sensor + actuator + cbm')
     for variant in variants:
         own, periods = run_bike(variant, run)
@@ -339,6 +398,9 @@ def main() -> None:
             f'({100.0 * periods["late"] / max(periods["pairs"], 1):.2f} %), interval p99 '
             f'{periods["interval_p99_us"]:.0f} us, rate held {periods["held"]:.3f}'
         )
+    latency, periods = run_bare_bike(run)
+    print(f'  {"bare rclpy nodes (bare_graph.py), the floor":<44} {latency}')
+    print(f'  {"":<44} plant: {periods}')
     print(f'load average at the end: {os.getloadavg()[0]:.1f}')
 
 

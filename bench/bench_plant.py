@@ -396,6 +396,56 @@ def bench_layouts() -> None:
         print(f'  {surface:4s} ' + '   '.join(cells))
 
 
+BARE_GRAPH = Path(__file__).with_name('bare_graph.py')
+BARE_PERIODS = 3000
+BARE_LAYOUTS = {
+    '4 processes': ['sensor', 'actuator', 'controller', 'plant'],
+    'simulated_bike + cbm (2 processes)': ['controller', 'plant,sensor,actuator'],
+    'all in one process': ['plant,sensor,actuator,controller'],
+}
+
+
+def bare_lockstep_rtf(groups: list[str], run: int) -> float:
+    """Real-time factor of BARE_PERIODS lock-step periods of bare rclpy nodes (bare_graph.py),
+    one process per group of roles; the last group holds the plant."""
+    namespace = f'/bare{os.getpid()}_{run}'
+    remaps = ['--ros-args', '-r', f'__ns:={namespace}', '-r', f'/clock:={namespace}/clock']
+    env = {**os.environ, EXECUTOR_ENV: 'events'}
+    others = [
+        subprocess.Popen([sys.executable, str(BARE_GRAPH), group, *remaps], env=env)
+        for group in groups[:-1]
+    ]
+    try:
+        plant = subprocess.run(
+            [sys.executable, str(BARE_GRAPH), groups[-1], '--periods', str(BARE_PERIODS),
+             *remaps],
+            env=env, capture_output=True, text=True, timeout=300.0,
+        )  # fmt: skip
+        found = REAL_TIME_FACTOR.search(plant.stdout)
+        if plant.returncode != 0 or found is None:
+            raise RuntimeError(f'bare lock-step run failed:\n{plant.stdout}{plant.stderr}')
+        return float(found.group(1))
+    finally:
+        for process in others:
+            process.send_signal(signal.SIGINT)
+        for process in others:
+            try:
+                process.wait(timeout=10.0)
+            except subprocess.TimeoutExpired:
+                process.kill()
+
+
+def bench_bare_layouts() -> None:
+    print(
+        f'rclpy floor of a lock-step period: the same messages, QoS and executor with bare nodes '
+        f'(bench/bare_graph.py, no model, no controller), {BARE_PERIODS} periods:'
+    )
+    cells = []
+    for run, (layout, groups) in enumerate(BARE_LAYOUTS.items()):
+        cells.append(f'{layout}: {bare_lockstep_rtf(groups, run):.2f}')
+    print('  real-time factor ' + '   '.join(cells))
+
+
 def main() -> None:
     print(
         f'control period {PERIOD_S} s, stop {SIMULATION.default_scenario.initial_speed_kmh} -> '
@@ -408,6 +458,7 @@ def main() -> None:
     bench_rclpy_floor()
     bench_publish_cost()
     bench_layouts()
+    bench_bare_layouts()
 
 
 if __name__ == '__main__':

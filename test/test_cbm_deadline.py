@@ -209,6 +209,33 @@ def test_hot_path_freezes_gc_and_collects_on_its_schedule(deadline_node):
     assert gc.isenabled()
 
 
+def test_a_status_due_while_samples_come_follows_the_next_command(deadline_node):
+    """Building and publishing the status costs ~0.7 ms: it goes into the gap after a command,
+    never between a sample's arrival and its command; with no samples, the timer publishes it."""
+    peer = deadline_node(surface='wet', status_rate_hz=0.1)  # the timer itself stays out
+    node = peer.node
+    published: list[str] = []
+    for name, publisher in (
+        ('command', node._command_publisher),
+        ('status', node._status_publisher),
+    ):
+        original = publisher.publish
+        publisher.publish = lambda message, name=name, original=original: (
+            published.append(name),
+            original(message),
+        )
+    peer.send(0, time.time())
+    node._status_tick()  # due while samples come
+    assert published == ['command']
+    peer.send(1, time.time())
+    assert published == ['command', 'command', 'status']
+    peer.send(2, time.time())
+    assert published == ['command', 'command', 'status', 'command']  # published once
+    node._status_tick()  # a sample came since the last tick: due
+    node._status_tick()  # none since: published by the timer
+    assert published[4:] == ['status']
+
+
 def test_start_up_parameters_are_read_only_and_checked(deadline_node, ros_context):
     peer = deadline_node(surface='wet')
     (result,) = peer.node.set_parameters([Parameter('deadline_s', value=0.005)])

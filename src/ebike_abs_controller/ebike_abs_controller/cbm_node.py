@@ -15,7 +15,10 @@ Topics (names relative to the node's namespace, except ``/diagnostics``):
   handshake matches commands to samples by them;
 * publishes ``abs/status`` (ebike_abs_msgs/AbsStatus) and ``/diagnostics``
   (diagnostic_msgs/DiagnosticArray) at ``status_rate_hz``, and at once when a fault is raised or
-  cleared.
+  cleared. A status that falls due while samples come is published right after the next
+  command, in the gap before the sample after it (building and publishing both messages takes
+  some 0.7 ms of Python, which a sample arriving meanwhile would wait for); with no samples, on
+  the timer's next tick.
 
 Each sample goes through :class:`~ebike_abs_controller.fault_monitor.FaultMonitor` and then
 :class:`~ebike_abs_controller.controller.Controller` (the same compiled kernel as the batch runner).
@@ -392,6 +395,8 @@ class AbsControllerNode(Node):
         )
         self._gc = GcSchedule(self._hot_path.gc_collect_period_s)
         self._gc_idle = True  # no sample answered since the last gc tick
+        self._status_idle = True  # no sample answered since the last status tick
+        self._status_due = False
         self._warm_up()
 
         # reliable and deep: a command per sample, none lost to a recorder that falls behind
@@ -400,7 +405,7 @@ class AbsControllerNode(Node):
         )
         self._status_publisher = self.create_publisher(AbsStatus, 'abs/status', 10)
         self._diagnostics_publisher = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
-        self.create_timer(1.0 / status_rate_hz, self._publish_status)
+        self.create_timer(1.0 / status_rate_hz, self._status_tick)
         self._watchdog = self.create_timer(self._watchdog_period_s(), self._check_timeout)
         self.add_on_set_parameters_callback(self._check_parameters)
         self.add_post_set_parameters_callback(self._apply_parameters)
@@ -697,9 +702,12 @@ class AbsControllerNode(Node):
         start_s = stamp_s if self._deadline.check_deadline else receipt_s
         self._deadline.record(time.time() - start_s, receipt_s)
         self._report_fault_change()
-        self._gc_idle = False
+        self._gc_idle = self._status_idle = False
+        if self._status_due:  # right after a command: the next sample is a period away
+            self._status_due = False
+            self._publish_status()
         if self._gc.due:
-            self._gc.collect()  # right after a command: the next sample is a period away
+            self._gc.collect()
 
     def _check_timeout(self) -> None:
         """Raise the sensor timeout; publish the timeout command (module docstring)."""
@@ -858,6 +866,14 @@ class AbsControllerNode(Node):
                 )
             ],
         )
+
+    def _status_tick(self) -> None:
+        """A status is due; published here only when no sample came since the last tick."""
+        if self._status_idle:
+            self._publish_status()
+        else:
+            self._status_due = True
+        self._status_idle = True
 
     def _publish_status(self) -> None:
         status = self._status()

@@ -58,8 +58,10 @@ lint: $(VENV)/.requirements.sha256
 format: $(VENV)/.requirements.sha256
 	$(SOURCE_VENV) && ruff format $(LINT_PATHS) && ruff check --fix $(LINT_PATHS)
 
+# every bench/*.py but bench/bare_*.py (bare rclpy nodes that the benchmarks start themselves)
 bench: build
-	$(SOURCE_WS) && shopt -s nullglob && for b in bench/*.py; do python "$$b"; done
+	$(SOURCE_WS) && shopt -s nullglob && for b in bench/*.py; do \
+	  case "$$b" in bench/bare_*) ;; *) python "$$b";; esac; done
 
 shell: build
 	$(SOURCE_WS) && PS1='(ebike-abs) \w$$ ' bash --norc -i

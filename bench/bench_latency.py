@@ -30,7 +30,6 @@ Run: ``python bench/bench_latency.py`` in a sourced workspace (``make bench`` ru
 from __future__ import annotations
 
 import os
-import signal
 import subprocess
 import sys
 import tempfile
@@ -46,6 +45,7 @@ from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, QoSReliabilityPolicy, qos_profile_sensor_data
 
+from bench_plant import stop_processes
 from ebike_abs_controller.node_params import stamp_seconds
 from ebike_abs_msgs.msg import PlantState, ValveCommand, WheelSpeed
 from ebike_abs_tuner.graph_episode import resolve_executable
@@ -172,17 +172,6 @@ def start_simulation(
         )
 
 
-def stop(processes: list[subprocess.Popen]) -> None:
-    for process in processes:
-        if process.poll() is None:
-            process.send_signal(signal.SIGINT)
-    for process in processes:
-        try:
-            process.wait(timeout=10.0)
-        except subprocess.TimeoutExpired:
-            process.kill()
-
-
 def node_row(diagnostics: dict[str, str]) -> dict[str, float]:
     return {
         'p50': float(diagnostics['latency_p50_us']),
@@ -251,13 +240,13 @@ def run_idle(hot_path: HotPath | None, run: int) -> tuple[dict, dict | str]:
             'lost': IDLE_SAMPLES - len(steps),
         }
         if hot_path is None:
-            stop([process])
+            stop_processes([process])
             return seen, log.read_text().strip()
         return seen, node_row(probe.diagnostics)
     finally:
         probe.close()
         context.try_shutdown()
-        stop([process])
+        stop_processes([process])
         logs.cleanup()
 
 
@@ -306,7 +295,7 @@ def run_bike(hot_path: HotPath, run: int) -> tuple[dict, dict]:
     finally:
         probe.close()
         context.try_shutdown()
-        stop(processes)
+        stop_processes(processes)
         logs.cleanup()
 
 
@@ -350,10 +339,10 @@ def run_bare_bike(run: int) -> tuple[str, str]:
         )  # fmt: skip
         if plant.returncode != 0:
             raise RuntimeError(f'bare realtime plant failed:\n{plant.stdout}{plant.stderr}')
-        stop([controller, *others])
+        stop_processes([controller, *others])
         return controller_log.read_text().strip(), plant.stdout.strip()
     finally:
-        stop([controller, *others])
+        stop_processes([controller, *others])
         logs.cleanup()
 
 

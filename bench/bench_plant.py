@@ -150,6 +150,18 @@ class ApplyController:
             self.final_s = time.perf_counter()
 
 
+def stop_processes(processes: list[subprocess.Popen]) -> None:
+    """SIGINT to every process still running, then wait for each (killed after 10 s)."""
+    for process in processes:
+        if process.poll() is None:
+            process.send_signal(signal.SIGINT)
+    for process in processes:
+        try:
+            process.wait(timeout=10.0)
+        except subprocess.TimeoutExpired:
+            process.kill()
+
+
 def graph_run(surface: str, executor_kind: str, run: int) -> tuple[float, float, float]:
     """(simulated s, wall s from state 0 to the finished state, braking distance m)."""
     namespace = f'/bench{os.getpid()}_{run}'
@@ -187,14 +199,7 @@ def graph_run(surface: str, executor_kind: str, run: int) -> tuple[float, float,
             final.position_m,
         )
     finally:
-        for process in processes:
-            if process.poll() is None:
-                process.send_signal(signal.SIGINT)
-        for process in processes:
-            try:
-                process.wait(timeout=10.0)
-            except subprocess.TimeoutExpired:
-                process.kill()
+        stop_processes(processes)
         executor.remove_node(controller.node)
         controller.node.destroy_node()
         context.try_shutdown()
@@ -369,14 +374,7 @@ def cbm_episode_rtf(surface: str, combined: bool, run: int) -> tuple[float, str]
         distance = re.search(r'braking distance ([0-9.]+) m', text).group(1)
         return float(found.group(1)), distance
     finally:
-        for process in processes:
-            if process.poll() is None:
-                process.send_signal(signal.SIGINT)
-        for process in processes:
-            try:
-                process.wait(timeout=10.0)
-            except subprocess.TimeoutExpired:
-                process.kill()
+        stop_processes(processes)
         logs.cleanup()
 
 
@@ -426,13 +424,7 @@ def bare_lockstep_rtf(groups: list[str], run: int) -> float:
             raise RuntimeError(f'bare lock-step run failed:\n{plant.stdout}{plant.stderr}')
         return float(found.group(1))
     finally:
-        for process in others:
-            process.send_signal(signal.SIGINT)
-        for process in others:
-            try:
-                process.wait(timeout=10.0)
-            except subprocess.TimeoutExpired:
-                process.kill()
+        stop_processes(others)
 
 
 def bench_bare_layouts() -> None:

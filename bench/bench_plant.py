@@ -10,7 +10,9 @@
 * the rclpy floor: the round trip of a message to another process and back, two of which a
   lock-step period needs when its four nodes are separate processes;
 * one lock-step episode with ``cbm`` as its own process, the simulation nodes either as three
-  processes or as one ``simulated_bike`` process.
+  processes or as one ``simulated_bike`` process, and (a layout the project does not offer) all
+  four nodes in one process;
+* the rclpy floor of those three layouts: the same graph with bare nodes (``bare_graph.py``).
 
 Run: ``make bench`` or ``python bench/bench_plant.py`` in a sourced workspace.
 """
@@ -336,15 +338,41 @@ def bench_publish_cost() -> None:
 
 REAL_TIME_FACTOR = re.compile(r'real-time factor ([0-9.]+)')
 
+# Not a layout the project offers (cbm stays in its own process, as on a bike): the simulated
+# bike's three nodes and cbm in one executor, to set beside the bare nodes' one-process floor.
+ONE_PROCESS = """
+import sys
+import rclpy
+from rclpy.parameter import Parameter
+from ebike_abs_controller.cbm_node import CbmNode
+from ebike_abs_controller.node_params import SPIN_TIMEOUT_S, make_executor, stop_requested
+from ebike_abs_plant.simulated_bike import build_nodes
 
-def cbm_episode_rtf(surface: str, combined: bool, run: int) -> tuple[float, str]:
-    """Real-time factor of one lock-step episode with ``cbm`` as its own process, as the
-    plant logs it; ``combined``: plant, sensor and actuator in one ``simulated_bike`` process."""
+rclpy.init(args=sys.argv)
+nodes = [*build_nodes(), CbmNode(parameter_overrides=[Parameter('use_sim_time', value=True)])]
+executor = make_executor()
+for node in nodes:
+    executor.add_node(node)
+while executor.context.ok() and not stop_requested(nodes[0]):
+    executor.spin_once(timeout_sec=SPIN_TIMEOUT_S)
+for node in nodes:
+    executor.remove_node(node)
+    node.destroy_node()
+rclpy.try_shutdown()
+"""
+
+
+def cbm_episode_rtf(surface: str, combined: bool, run: int, one_process: bool = False):
+    """(real-time factor, braking distance) of one lock-step episode with ``cbm`` as its own
+    process, as the plant logs it; ``combined``: plant, sensor and actuator in one
+    ``simulated_bike`` process; ``one_process``: ``cbm`` in that process too (ONE_PROCESS)."""
     namespace = f'/layout{os.getpid()}_{run}'
     remaps = ['-r', f'__ns:={namespace}', '-r', f'/clock:={namespace}/clock']
     scenario = [f'surface:={surface}', 'max_duration_s:=3.0', 'exit_on_finish:=true']
     plant_params = [*scenario, 'wait_for_subscribers:=1', 'lockstep_timeout_s:=60.0']
-    if combined:
+    if one_process:
+        launches = [('one_process', plant_params)]
+    elif combined:
         launches = [('simulated_bike', plant_params)]
     else:
         launches = [
@@ -357,10 +385,12 @@ def cbm_episode_rtf(surface: str, combined: bool, run: int) -> tuple[float, str]
     try:
         cbm = [str(resolve_executable('ebike_abs_controller', 'cbm')), '--ros-args', *remaps,
                '-p', 'use_sim_time:=true', '-p', f'surface:={surface}']  # fmt: skip
-        with (Path(logs.name) / 'cbm.log').open('w') as log:
-            processes.append(subprocess.Popen(cbm, stdout=log, stderr=log))
+        if not one_process:
+            with (Path(logs.name) / 'cbm.log').open('w') as log:
+                processes.append(subprocess.Popen(cbm, stdout=log, stderr=log))
         for module, params in launches:
-            command = [sys.executable, '-m', f'ebike_abs_plant.{module}', '--ros-args', *remaps]
+            program = ['-c', ONE_PROCESS] if one_process else ['-m', f'ebike_abs_plant.{module}']
+            command = [sys.executable, *program, '--ros-args', *remaps]
             for param in params:
                 command += ['-p', param]
             with (Path(logs.name) / f'{module}.log').open('w') as log:
@@ -380,16 +410,19 @@ def cbm_episode_rtf(surface: str, combined: bool, run: int) -> tuple[float, str]
 
 def bench_layouts() -> None:
     print(
-        'lock-step episode with cbm as its own process (3 s simulated at most), real-time factor '
-        'as the plant logs it:'
+        'lock-step episode with cbm (3 s simulated at most), real-time factor as the plant logs it:'
     )
     run = 0
+    layouts = {
+        '4 processes': (False, False),
+        'simulated_bike + cbm (2 processes)': (True, False),
+        'all in one process (not offered)': (True, True),
+    }
     for surface in ('wet', 'ice'):
         cells = []
-        for combined in (False, True):
-            rtf, distance = cbm_episode_rtf(surface, combined, run)
+        for layout, (combined, one_process) in layouts.items():
+            rtf, distance = cbm_episode_rtf(surface, combined, run, one_process)
             run += 1
-            layout = 'simulated_bike + cbm (2 processes)' if combined else '4 processes'
             cells.append(f'{layout}: {rtf:.2f} ({distance} m)')
         print(f'  {surface:4s} ' + '   '.join(cells))
 

@@ -212,8 +212,10 @@ def test_hot_path_freezes_gc_and_collects_on_its_schedule(deadline_node):
 def test_a_status_due_while_samples_come_follows_the_next_command(deadline_node):
     """Building and publishing the status costs ~0.7 ms: it goes into the gap after a command,
     never between a sample's arrival and its command; with no samples, the timer publishes it."""
-    peer = deadline_node(surface='wet', status_rate_hz=0.1)  # the timer itself stays out
+    peer = deadline_node(surface='wet')
     node = peer.node
+    (status_timer,) = [t for t in node.timers if t.callback == node._status_tick]
+    status_timer.cancel()  # its ticks are called here, in a known order
     published: list[str] = []
     for name, publisher in (
         ('command', node._command_publisher),

@@ -214,7 +214,7 @@ def test_a_status_due_while_samples_come_follows_the_next_command(deadline_node)
     never between a sample's arrival and its command; with no samples, the timer publishes it."""
     peer = deadline_node(surface='wet')
     node = peer.node
-    (status_timer,) = [t for t in node.timers if t.callback == node._status_tick]
+    (status_timer,) = [t for t in node.timers if t.callback == node._status_job.tick]
     status_timer.cancel()  # its ticks are called here, in a known order
     published: list[str] = []
     for name, publisher in (
@@ -227,14 +227,14 @@ def test_a_status_due_while_samples_come_follows_the_next_command(deadline_node)
             original(message),
         )
     peer.send(0, time.time())
-    node._status_tick()  # due while samples come
+    node._status_job.tick()  # due while samples come
     assert published == ['command']
     peer.send(1, time.time())
     assert published == ['command', 'command', 'status']
     peer.send(2, time.time())
     assert published == ['command', 'command', 'status', 'command']  # published once
-    node._status_tick()  # a sample came since the last tick: due
-    node._status_tick()  # none since: published by the timer
+    node._status_job.tick()  # a sample came since the last tick: due
+    node._status_job.tick()  # none since: published by the timer
     assert published[4:] == ['status']
 
 

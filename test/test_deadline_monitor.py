@@ -15,6 +15,7 @@ from ebike_abs_controller.config import ConfigError, from_mapping
 from ebike_abs_controller.controller import controller_params_path, load_ros_parameters
 from ebike_abs_controller.deadline_monitor import DeadlineMonitor, DeadlineSettings
 from ebike_abs_controller.hot_path import (
+    GapJob,
     GcSchedule,
     HotPathSettings,
     parse_cpu_list,
@@ -167,6 +168,23 @@ def test_realtime_priority_is_set_or_refused_with_one_line():
     else:
         assert warning.startswith('realtime_priority 10: SCHED_FIFO refused (')
         assert '\n' not in warning
+
+
+def test_a_gap_job_waits_for_the_next_command_while_samples_come():
+    runs: list[int] = []
+    job = GapJob(lambda: runs.append(len(runs)))
+    job.tick()  # no sample since the last tick: at once
+    assert runs == [0]
+    job.after_command()
+    job.tick()  # a sample came since: due, not run
+    assert runs == [0] and job.due
+    job.after_command()  # right after the next command
+    assert runs == [0, 1] and not job.due
+    job.after_command()
+    assert runs == [0, 1]  # once per tick
+    job.tick()
+    job.tick()  # none since the tick before: at once
+    assert runs == [0, 1, 2]
 
 
 def test_gc_schedule_freezes_disables_and_gives_back():

@@ -108,6 +108,7 @@ from ebike_abs_controller.controller import (
 from ebike_abs_controller.deadline_monitor import DeadlineMonitor, DeadlineSettings
 from ebike_abs_controller.fault_monitor import FAULT_NAMES, FAULT_NONE, FaultMonitor, FaultSettings
 from ebike_abs_controller.hot_path import (
+    GapJob,
     GcSchedule,
     HotPathSettings,
     pin_to_cpus,
@@ -394,9 +395,7 @@ class AbsControllerNode(Node):
             deadline_settings, check_deadline=not self.get_parameter('use_sim_time').value
         )
         self._gc = GcSchedule(self._hot_path.gc_collect_period_s)
-        self._gc_idle = True  # no sample answered since the last gc tick
-        self._status_idle = True  # no sample answered since the last status tick
-        self._status_due = False
+        self._status_job = GapJob(self._publish_status)
         self._warm_up()
 
         # reliable and deep: a command per sample, none lost to a recorder that falls behind
@@ -405,7 +404,7 @@ class AbsControllerNode(Node):
         )
         self._status_publisher = self.create_publisher(AbsStatus, 'abs/status', 10)
         self._diagnostics_publisher = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
-        self.create_timer(1.0 / status_rate_hz, self._status_tick)
+        self.create_timer(1.0 / status_rate_hz, self._status_job.tick)
         self._watchdog = self.create_timer(self._watchdog_period_s(), self._check_timeout)
         self.add_on_set_parameters_callback(self._check_parameters)
         self.add_post_set_parameters_callback(self._apply_parameters)
@@ -627,7 +626,7 @@ class AbsControllerNode(Node):
             if warning is not None:
                 self.get_logger().warning(warning)
         if self._gc.active:
-            self.create_timer(self._gc.period_s, self._gc_tick)
+            self.create_timer(self._gc.period_s, self._gc.tick)
         self._gc.start()
         gc_text = (
             f'frozen, collected every {self._gc.period_s} s' if self._gc.active else 'automatic'
@@ -638,14 +637,6 @@ class AbsControllerNode(Node):
             f'{self._hot_path.realtime_priority}; deadline {self._deadline.settings.deadline_s} s'
             f'{"" if self._deadline.check_deadline else " (sim time: not checked)"}'
         )
-
-    def _gc_tick(self) -> None:
-        """Collections are due; collect here only when no sample came since the last tick."""
-        if self._gc_idle:
-            self._gc.collect()
-        else:
-            self._gc.due = True
-        self._gc_idle = True
 
     def destroy_node(self) -> None:
         """Destroy the node; the process gets its automatic garbage collector back."""
@@ -702,12 +693,9 @@ class AbsControllerNode(Node):
         start_s = stamp_s if self._deadline.check_deadline else receipt_s
         self._deadline.record(time.time() - start_s, receipt_s)
         self._report_fault_change()
-        self._gc_idle = self._status_idle = False
-        if self._status_due:  # right after a command: the next sample is a period away
-            self._status_due = False
-            self._publish_status()
-        if self._gc.due:
-            self._gc.collect()
+        # right after a command, the next sample a period away: a due status, a due collection
+        self._status_job.after_command()
+        self._gc.after_command()
 
     def _check_timeout(self) -> None:
         """Raise the sensor timeout; publish the timeout command (module docstring)."""
@@ -866,14 +854,6 @@ class AbsControllerNode(Node):
                 )
             ],
         )
-
-    def _status_tick(self) -> None:
-        """A status is due; published here only when no sample came since the last tick."""
-        if self._status_idle:
-            self._publish_status()
-        else:
-            self._status_due = True
-        self._status_idle = True
 
     def _publish_status(self) -> None:
         status = self._status()

@@ -14,6 +14,10 @@
   sets both per thread. Where the OS refuses (no ``CAP_SYS_NICE``, no ``rtprio`` limit, another
   OS), they return a one-line warning and the node runs on as before.
 
+* **Periodic work off the sample path** (:class:`GapJob`): the collection above and the node's
+  status messages are due on timers, but run in the gap right after a command while samples come
+  (from the timer itself only when none came since its last tick).
+
 Settings: :class:`HotPathSettings`, the ``cbm`` node's read-only parameters (defaults in
 ``config/cbm.params.yaml``).
 """
@@ -22,6 +26,7 @@ from __future__ import annotations
 
 import gc
 import os
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -116,8 +121,43 @@ def use_realtime_priority(priority: int) -> str | None:
     return None
 
 
-class GcSchedule:
-    """The node's own garbage-collection schedule (module docstring).
+class GapJob:
+    """A periodic job kept out of the time between a sample's arrival and its command.
+
+    Its timer calls :meth:`tick`; the node calls :meth:`after_command` once it has answered a
+    sample. A tick runs the job at once when no sample was answered since the tick before, else
+    the job becomes ``due`` and runs after the next command, when the next sample is a period
+    away.
+
+    Parameters
+    ----------
+    run : Callable[[], None]
+        The job.
+    """
+
+    def __init__(self, run: Callable[[], None]) -> None:
+        self._run = run
+        self.due = False
+        self._idle = True  # no sample answered since the last tick
+
+    def tick(self) -> None:
+        """The job's period has passed (its timer)."""
+        if self._idle:
+            self._run()
+        else:
+            self.due = True
+        self._idle = True
+
+    def after_command(self) -> None:
+        """A sample was answered: run the job now if it is due."""
+        self._idle = False
+        if self.due:
+            self.due = False
+            self._run()
+
+
+class GcSchedule(GapJob):
+    """The node's own garbage-collection schedule (module docstring), a :class:`GapJob`.
 
     Parameters
     ----------
@@ -126,8 +166,8 @@ class GcSchedule:
     """
 
     def __init__(self, period_s: float) -> None:
+        super().__init__(self.collect)
         self.period_s = period_s
-        self.due = False
         self.collections = 0
 
     @property

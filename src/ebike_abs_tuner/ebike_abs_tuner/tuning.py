@@ -164,7 +164,7 @@ class SearchSpace:
         values = []
         for name in self.gene_names:
             value: object = params
-            for part in (self.params.get(name) or _field_path(params, name)).split('.'):
+            for part in _gene_path(params, name, self.params).split('.'):
                 value = getattr(value, part)
             values.append(float(value))
         return np.array(values)
@@ -394,9 +394,13 @@ def with_gains(
     """
     result = base
     for name, value in gains.items():
-        path = (params or {}).get(name) or _field_path(base, name)
-        result = _replaced(result, path.split('.'), value)
+        result = _replaced(result, _gene_path(base, name, params).split('.'), value)
     return result
+
+
+def _gene_path(base: ControllerParams, name: str, params: Mapping[str, str] | None) -> str:
+    """Dotted path of the field gene ``name`` sets: ``params[name]`` if given, else found."""
+    return (params or {}).get(name) or _field_path(base, name)
 
 
 def _field_path(params: object, name: str) -> str:
@@ -485,23 +489,16 @@ class ScenarioScorer:
         ) / (2.0 * np.maximum(kpis[:, :, K_MEAN_DECEL_MPS2], 0.1))
         distance = np.where(~stopped & ~cut, distance + remaining, distance)
         epsilon = distance / self.bound_m[:, None]
-        deep_time = np.where(
-            self.deep_slip[:, None] < -0.7,
-            kpis[:, :, K_LOCKED_TIME_S],
-            kpis[:, :, K_NEAR_LOCK_TIME_S],
-        )
-        deep_fraction = deep_time / np.maximum(kpis[:, :, K_END_TIME_S], 1e-3)
         longer = np.where(
             self.abs_off_pitched_over[:, None],
             0.0,
             np.maximum(distance / self.abs_off_m[:, None] - 1.0, 0.0),
         )
         settings = self.settings
-        pitched = kpis[:, :, K_PITCH_OVER] > 0.5
-        lifted = kpis[:, :, K_MAX_REAR_LIFT_M] > settings.rear_lift_limit_m
+        pitched, lifted = self._unsafe(kpis)
         return (
             epsilon
-            + settings.deep_slip_penalty * deep_fraction
+            + settings.deep_slip_penalty * self._deep_fraction(kpis)
             + settings.abs_off_penalty * longer
             + settings.pitch_over_penalty * pitched
             + settings.rear_lift_penalty * lifted
@@ -520,10 +517,24 @@ class ScenarioScorer:
         over = epsilon > self.constraint.bound_ratio_limit
         return self.constrained[:, None] & (over | unsafe)
 
-    def _deep_time(self, kpis: np.ndarray) -> np.ndarray:
-        """Time at deep slip (S, N): below -0.9 on snow and ice, below -0.5 on dry and wet."""
+    def _deep_fraction(self, kpis: np.ndarray) -> np.ndarray:
+        """Fraction (S, N) of each stop at deep slip, from ``kpis`` (S, N, K).
+
+        Deep: below -0.9 on snow and ice, below -0.5 on dry and wet.
+        """
         locked = self.deep_slip[:, None] <= LOCK_SLIP
-        return np.where(locked, kpis[:, :, K_LOCKED_TIME_S], kpis[:, :, K_NEAR_LOCK_TIME_S])
+        deep_s = np.where(locked, kpis[:, :, K_LOCKED_TIME_S], kpis[:, :, K_NEAR_LOCK_TIME_S])
+        return deep_s / np.maximum(kpis[:, :, K_END_TIME_S], 1e-3)
+
+    def _unsafe(self, kpis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(pitched over, rear lifted beyond ``rear_lift_limit_m``), each (S, N).
+
+        ``kpis``: (S, N, K), as in :meth:`scores`.
+        """
+        return (
+            kpis[:, :, K_PITCH_OVER] > 0.5,
+            kpis[:, :, K_MAX_REAR_LIFT_M] > self.settings.rear_lift_limit_m,
+        )
 
     def aggregate(self, scores: np.ndarray) -> np.ndarray:
         """Scores (S, N) over the scenarios by the robust mode: (N,).
@@ -553,9 +564,8 @@ class ScenarioScorer:
         scores = self.scores(result)[:, 0]
         kpis = result.kpis
         epsilon = kpis[:, K_DISTANCE_M] / self.bound_m
-        deep = np.where(
-            self.deep_slip < -0.7, kpis[:, K_LOCKED_TIME_S], kpis[:, K_NEAR_LOCK_TIME_S]
-        )
+        deep_fraction = self._deep_fraction(kpis[:, None, :])[:, 0]
+        pitched, lifted = (flags[:, 0] for flags in self._unsafe(kpis[:, None, :]))
         ratio_off = kpis[:, K_DISTANCE_M] / self.abs_off_m
         comparable = ~self.abs_off_pitched_over
         return {
@@ -568,27 +578,15 @@ class ScenarioScorer:
             'abs_off_mean_m': float(self.abs_off_m.mean()),
             'longer_than_abs_off': int(np.count_nonzero(comparable & (ratio_off > 1.0))),
             'worst_vs_abs_off': float(ratio_off[comparable].max()) if comparable.any() else 0.0,
-            'deep_slip_fraction_mean': float(
-                (deep / np.maximum(kpis[:, K_END_TIME_S], 1e-3)).mean()
-            ),
-            'deep_slip_fraction_worst': float(
-                (deep / np.maximum(kpis[:, K_END_TIME_S], 1e-3)).max()
-            ),
+            'deep_slip_fraction_mean': float(deep_fraction.mean()),
+            'deep_slip_fraction_worst': float(deep_fraction.max()),
             'locked': int(np.count_nonzero(kpis[:, K_LOCKED] > 0.5)),
-            'pitch_over': int(np.count_nonzero(kpis[:, K_PITCH_OVER] > 0.5)),
+            'pitch_over': int(np.count_nonzero(pitched)),
             'max_rear_lift_m': float(kpis[:, K_MAX_REAR_LIFT_M].max()),
-            'rear_lift_over_limit': int(
-                np.count_nonzero(kpis[:, K_MAX_REAR_LIFT_M] > self.settings.rear_lift_limit_m)
-            ),
+            'rear_lift_over_limit': int(np.count_nonzero(lifted)),
             'constrained': int(np.count_nonzero(self.constrained)),
             'constraint_violations': int(
-                np.count_nonzero(
-                    self.violations(
-                        epsilon[:, None],
-                        (kpis[:, K_PITCH_OVER] > 0.5)[:, None]
-                        | (kpis[:, K_MAX_REAR_LIFT_M] > self.settings.rear_lift_limit_m)[:, None],
-                    )
-                )
+                np.count_nonzero(self.violations(epsilon[:, None], (pitched | lifted)[:, None]))
             ),
             'constrained_bound_ratio_worst': float(epsilon[self.constrained].max())
             if self.constrained.any()

@@ -75,14 +75,19 @@ class Peer:
         assert wait_for_match(executor, self.publisher)
         assert spin_until(executor, lambda: command_sub.get_publisher_count() > 0, 10.0)
 
-    def send(self, step, time_s, value, valid=True, stamp=None, **fields):
-        """Publish one sample and wait for the command answering it (resent if lost)."""
+    def message(self, step, time_s, value, valid=True, stamp=None, **fields):
+        """One sample of the peer's type: wheel speed (or true slip) ``value`` at ``time_s``."""
         if self.sample_type is WheelSpeed:
             sample = WheelSpeed(step=step, wheel_speed_radps=value, valid=valid)
         else:
             sample = PlantState(step=step, wheel_speed_radps=19.0, relaxed_slip=value, **fields)
         sample.header.stamp = stamp if stamp is not None else seconds_stamp(time_s)
         sample.header.frame_id = 'front_wheel'
+        return sample
+
+    def send(self, step, time_s, value, valid=True, stamp=None, **fields):
+        """Publish one sample and wait for the command answering it (resent if lost)."""
+        sample = self.message(step, time_s, value, valid, stamp, **fields)
 
         def answered():
             return any(
@@ -359,12 +364,6 @@ def test_in_lock_step_a_front_sample_waits_for_the_rear_sample_of_its_step(cbm_p
     settings = load_controller_settings()
     same_step, previous_step = (Controller(settings.controller_params('cbm')) for _ in range(2))
 
-    def sample(step, value):
-        message = WheelSpeed(step=step, wheel_speed_radps=value, valid=True)
-        message.header.stamp = seconds_stamp(step * PERIOD_S)
-        message.header.frame_id = 'front_wheel'
-        return message
-
     for k in range(count):
         expected = same_step.step(
             k * PERIOD_S, wheel_sample(front_radps[k]), wheel_sample(rear_radps[k])
@@ -373,8 +372,8 @@ def test_in_lock_step_a_front_sample_waits_for_the_rear_sample_of_its_step(cbm_p
             k * PERIOD_S, wheel_sample(front_radps[k]), wheel_sample(rear_radps[max(k - 1, 0)])
         )
         answered = len(peer.commands)
-        peer.publisher.publish(sample(k, front_radps[k]))  # the front first, then its rear
-        rear_publisher.publish(sample(k, rear_radps[k]))
+        peer.publisher.publish(peer.message(k, k * PERIOD_S, front_radps[k]))  # front first
+        rear_publisher.publish(peer.message(k, k * PERIOD_S, rear_radps[k]))  # then its rear
         assert spin_until(peer.executor, lambda n=answered: len(peer.commands) > n, REPLY_TIMEOUT_S)
         assert peer.commands[-1].step == k and peer.commands[-1].command == expected
     assert peer.node.controller.rear_reference
@@ -383,7 +382,7 @@ def test_in_lock_step_a_front_sample_waits_for_the_rear_sample_of_its_step(cbm_p
     assert previous_step.reference_speed_mps != same_step.reference_speed_mps
     # a rear sample that does not come: the front is answered after rear_wait_s (wall clock)
     answered = len(peer.commands)
-    peer.publisher.publish(sample(count, front_radps[-1]))
+    peer.publisher.publish(peer.message(count, count * PERIOD_S, front_radps[-1]))
     spin_until(peer.executor, lambda: False, 0.3)
     assert len(peer.commands) == answered
     assert spin_until(peer.executor, lambda: len(peer.commands) > answered, 10.0)

@@ -48,7 +48,7 @@ DISCOVERY_S = 1.0  # after every role is matched, before step 0
 START_TIMEOUT_S = 60.0
 
 
-def sim_time_node(name: str, sim_time: bool) -> Node:
+def clocked_node(name: str, sim_time: bool) -> Node:
     """A node on ``/clock`` time (``sim_time``), as the sensor, actuator and controller nodes run
     in lock-step, else on the wall clock."""
     return rclpy.create_node(
@@ -74,7 +74,6 @@ class BarePlant(Node):
     def start_realtime(self) -> None:
         """Publish PlantState on a 1 kHz wall-clock timer, stamped with the wall clock."""
         self.realtime = True
-        self.started_s = time.perf_counter()
         self.create_timer(PERIOD_S, self._tick)
 
     def _tick(self) -> None:
@@ -126,7 +125,7 @@ def build(
         plant = BarePlant(periods)
         nodes.append(plant)
     if 'sensor' in roles:
-        sensor = sim_time_node('bare_sensor', sim_time)
+        sensor = clocked_node('bare_sensor', sim_time)
         rear = sensor.create_publisher(WheelSpeed, 'rear_wheel/speed', stream_qos(True))
         front = sensor.create_publisher(WheelSpeed, 'wheel/speed', stream_qos(True))
 
@@ -137,7 +136,7 @@ def build(
         sensor.create_subscription(PlantState, 'plant/state', measure, qos_profile_sensor_data)
         nodes.append(sensor)
     if 'controller' in roles:
-        controller = sim_time_node('bare_controller', sim_time)
+        controller = clocked_node('bare_controller', sim_time)
         command = controller.create_publisher(ValveCommand, 'abs/valve_command', stream_qos(True))
         newest_rear: list[WheelSpeed] = []
 
@@ -157,7 +156,7 @@ def build(
         controller.create_subscription(WheelSpeed, 'wheel/speed', answer, qos_profile_sensor_data)
         nodes.append(controller)
     if 'actuator' in roles:
-        actuator = sim_time_node('bare_actuator', sim_time)
+        actuator = clocked_node('bare_actuator', sim_time)
         valve_state = actuator.create_publisher(ValveState, 'abs/valve_state', stream_qos(True))
 
         def actuate(command: ValveCommand) -> None:

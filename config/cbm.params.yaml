@@ -73,6 +73,13 @@
     # a CBM release while the slip is within this x the peak slip becomes HOLD (0: never)
     slip_release_gate_factor: 0.5
     slip_safety_net_min_release_s: 0.01
+    # below slip_hold_low_speed_mps (reference speed), once the tyre has limited the pressure in
+    # this stop (a hold at the peak or a safety-net release), the slip hold acts at
+    # low_speed_factor x the peak slip instead: a margin for load dips that the 48-tooth wheel
+    # reports late at low speed (chosen on training roads, README "Running cbm on a bike";
+    # factor = hold factor: off)
+    slip_hold_low_speed_mps: 5.0
+    slip_hold_low_speed_factor: 0.3
     # lift-off protection (issue 11; rear reference only): bike deceleration against the pitch
     # limit g (1 - lambda) L / h_G = 7.35 m/s^2: HOLD at hold_fraction of it, RELEASE at
     # release_fraction; a rear wheel decelerating rear_drop_mps2 less than the bike near the

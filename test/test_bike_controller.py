@@ -336,14 +336,26 @@ def test_friction_estimate_drops_at_a_run_away_and_probes_upward_while_holding()
     assert fr['mu_hat'] == pytest.approx(0.1, rel=0.01)
 
 
-def supervisor_run(slips, decels, rear_accels, **overrides):
+def supervisor_run(slips, decels, rear_accels, speeds=None, **overrides):
     record = bike_params(**overrides).as_array()['supervisor'][()]
     state = initial_supervisor_state(1)
+    speeds = np.full(len(slips), 10.0) if speeds is None else speeds
     out = []
-    for k, (slip, decel, rear_accel) in enumerate(zip(slips, decels, rear_accels, strict=True)):
+    rows = zip(slips, decels, rear_accels, speeds, strict=True)
+    for k, (slip, decel, rear_accel, speed) in enumerate(rows):
         out.append(
             supervise(
-                state[0], k * PERIOD_S, COMMAND_APPLY, True, slip, -0.31, decel, rear_accel, record
+                state[0],
+                k * PERIOD_S,
+                COMMAND_APPLY,
+                True,
+                slip,
+                -0.31,
+                decel,
+                rear_accel,
+                record,
+                False,
+                speed,
             )
         )
     return out
@@ -364,6 +376,37 @@ def test_safety_net_releases_a_slow_slide_into_lock():
     assert np.all(commands[: int(np.argmax(slips < 0.7 * -0.31))] == COMMAND_APPLY)
     off = supervisor_run(slips, np.ones(500), -np.ones(500), slip_safety_net=False)
     assert all(c == COMMAND_APPLY for c, _ in off)
+
+
+def test_below_the_low_speed_the_slip_hold_keeps_a_margin_below_the_peak():
+    settings = bike_settings()
+    low_mps = settings.slip_hold_low_speed_mps
+    low_factor = settings.slip_hold_low_speed_factor
+    assert 0.0 < low_factor < settings.slip_safety_net_hold_factor  # the shipped defaults
+    # the slip sits between the low-speed and the normal hold threshold, the bike slows down
+    slip = 0.5 * (low_factor + settings.slip_safety_net_hold_factor) * -0.31
+    speeds = np.linspace(low_mps + 2.0, low_mps - 2.0, 400)
+    # a dry road: the tyre never limited the pressure, the margin would only cost
+    out = supervisor_run(np.full(400, slip), np.ones(400), -np.ones(400), speeds)
+    assert all(c == COMMAND_APPLY for c, _ in out)
+    # after a hold at the peak (the first 20 ms) the tyre is known to limit: below the low
+    # speed the pressure is held short of the peak
+    slips = np.full(400, slip)
+    slips[:20] = (settings.slip_safety_net_hold_factor + 0.1) * -0.31
+    out = supervisor_run(slips, np.ones(400), -np.ones(400), speeds)
+    commands = np.array([c for c, _ in out])
+    assert np.all(commands[:20] == COMMAND_HOLD)
+    assert np.all(commands[20:][speeds[20:] >= low_mps] == COMMAND_APPLY)
+    assert np.all(commands[speeds < low_mps] == COMMAND_HOLD)
+    # factor = hold factor: no low-speed margin
+    same = supervisor_run(
+        slips,
+        np.ones(400),
+        -np.ones(400),
+        speeds,
+        slip_hold_low_speed_factor=settings.slip_safety_net_hold_factor,
+    )
+    assert all(c == COMMAND_APPLY for c, _ in same[20:])
 
 
 def test_lift_off_protection_holds_and_releases_at_the_pitch_limit():

@@ -17,6 +17,18 @@ release while the slip is still within ``release_gate_factor`` times the peak sl
 stable side of its peak: a road bump or sensor noise moved the wheel, not a run-away) becomes HOLD
 (mixed slip-deceleration logic).
 
+**Low-speed slip hold.** Below ``low_speed_mps`` of reference speed the slip hold acts at
+``low_speed_hold_factor`` x the peak slip instead of ``net_hold_factor``: a margin below the
+force peak. At low speed a tone wheel's edges come far apart (48 teeth at 4 m/s: one every
+11 ms), while a wheel held near its peak through a load dip of a rough road (measured: the front
+load falling 24 % in 25 ms on a class B road) runs from the peak into lock within one tooth
+period; the release then needs 0.2-0.3 s at 110 bar/s, because the sliding tyre and the load it
+has lost with the deceleration free the wheel only far below the pressure that locked it.
+It acts once the tyre has limited the pressure in this stop (a slip hold at the peak or a
+safety-net release; not a CBM release, which a bump fires too): on a dry road whose tyre takes
+the whole supply the margin would only cost distance. This hold is short of the peak, so it is
+no friction evidence (``slip_hold`` stays False).
+
 **Lift-off protection** (Bosch eBike ABS's rear-wheel lift-off detection). With the front brake
 alone the rear wheel unloads completely at the deceleration
 
@@ -78,6 +90,7 @@ SUPERVISOR_STATE_DTYPE = np.dtype(
         ('lift_release_until_s', np.float64),
         ('lift_active', np.bool_),  # the lift-off protection limits the pressure now
         ('slip_hold', np.bool_),  # the pressure is held at the tyre's peak slip now
+        ('limit_seen', np.bool_),  # the tyre, not the supply, limited the pressure in this stop
         ('decel_peak_mps2', np.float64),  # recent peak of the bike deceleration (decaying)
         ('time_s', np.float64),
     ]
@@ -92,6 +105,8 @@ SUPERVISOR_PARAMS_DTYPE = np.dtype(
         ('net_hold_factor', np.float64),
         ('release_gate_factor', np.float64),
         ('net_min_release_s', np.float64),
+        ('low_speed_mps', np.float64),
+        ('low_speed_hold_factor', np.float64),
         ('lift_enabled', np.bool_),
         ('pitch_limit_mps2', np.float64),
         ('hold_fraction', np.float64),
@@ -113,6 +128,8 @@ class SupervisorParams:
     net_hold_factor: float = bounded(0.0, 10.0)
     release_gate_factor: float = bounded(0.0, 10.0)
     net_min_release_s: float = bounded(0.0, 1.0)
+    low_speed_mps: float = bounded(0.0, 100.0)
+    low_speed_hold_factor: float = bounded(0.0, 10.0)
     lift_enabled: bool
     pitch_limit_mps2: float = bounded(0.0, 100.0, strict_min=True)
     hold_fraction: float = bounded(0.0, 2.0)
@@ -147,6 +164,7 @@ def reset_supervisor(sup):
     sup.lift_release_until_s = -np.inf
     sup.lift_active = False
     sup.slip_hold = False
+    sup.limit_seen = False
     sup.decel_peak_mps2 = 0.0
 
 
@@ -162,6 +180,7 @@ def supervise(
     rear_accel_mps2,
     params,
     rear_departed=False,
+    reference_mps=np.inf,
 ):
     """Final valve command and the cause of a RELEASE it commands itself.
 
@@ -188,6 +207,8 @@ def supervise(
     rear_departed : bool
         Not ``rear_ok`` although the rear stream is there and sound: the rear wheel stopped
         turning with the bike (locked by the rear brake, or lifted; module docstring).
+    reference_mps : float
+        Reference (bike) speed; below ``low_speed_mps`` the low-speed slip hold applies.
 
     Returns
     -------
@@ -216,8 +237,16 @@ def supervise(
             and time_s - sup.net_since_s + 1e-9 >= params.net_min_release_s
         ):
             sup.net_active = False
+        # held at the peak (friction evidence), or short of it with the low-speed margin
         sup.slip_hold = command == COMMAND_APPLY and slip < params.net_hold_factor * peak_slip
-        if sup.slip_hold:
+        sup.limit_seen = sup.limit_seen or sup.slip_hold or sup.net_active
+        margin_hold = (
+            sup.limit_seen
+            and command == COMMAND_APPLY
+            and reference_mps < params.low_speed_mps
+            and slip < params.low_speed_hold_factor * peak_slip
+        )
+        if sup.slip_hold or margin_hold:
             command = COMMAND_HOLD
         elif command == COMMAND_RELEASE and slip > params.release_gate_factor * peak_slip:
             command = COMMAND_HOLD

@@ -373,6 +373,8 @@ class ControllerSettings:
     slip_safety_net_hold_factor: float = bounded(0.0, 10.0)
     slip_release_gate_factor: float = bounded(0.0, 10.0)
     slip_safety_net_min_release_s: float = bounded(0.0, 1.0)
+    slip_hold_low_speed_mps: float = bounded(0.0, 100.0)
+    slip_hold_low_speed_factor: float = bounded(0.0, 10.0)
     lift_off_protection: bool
     lift_off_hold_fraction: float = bounded(0.0, 2.0)
     lift_off_release_fraction: float = bounded(0.0, 2.0)
@@ -534,6 +536,8 @@ class ControllerSettings:
             net_hold_factor=self.slip_safety_net_hold_factor,
             release_gate_factor=self.slip_release_gate_factor,
             net_min_release_s=self.slip_safety_net_min_release_s,
+            low_speed_mps=self.slip_hold_low_speed_mps,
+            low_speed_hold_factor=self.slip_hold_low_speed_factor,
             lift_enabled=self.lift_off_protection,
             pitch_limit_mps2=min(pitch_limit, 100.0),
             hold_fraction=self.lift_off_hold_fraction,
@@ -732,6 +736,7 @@ def _bike_step(row, time_s, front, rear, params):
         row.rear.omega_dot_radps2 * rear_radius,
         params.supervisor,
         rear_departed,
+        reference_mps,
     )
     if supervisor_cause != CAUSE_NONE:
         cause = supervisor_cause

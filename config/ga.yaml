@@ -30,7 +30,8 @@ search:
 shared:
   surfaces: [dry, wet, snow, ice]
   genes: [slip_safety_net_hold_factor, slip_safety_net_factor, slip_safety_net_time_s,
-          slip_safety_net_recover_factor, slip_release_gate_factor, friction_runaway_margin]
+          slip_safety_net_recover_factor, slip_release_gate_factor, friction_runaway_margin,
+          slip_hold_low_speed_mps, slip_hold_low_speed_factor]
   params:
     slip_safety_net_hold_factor: bike.supervisor.net_hold_factor
     slip_safety_net_factor: bike.supervisor.net_slip_factor
@@ -38,6 +39,8 @@ shared:
     slip_safety_net_recover_factor: bike.supervisor.net_recover_factor
     slip_release_gate_factor: bike.supervisor.release_gate_factor
     friction_runaway_margin: bike.friction.runaway_margin
+    slip_hold_low_speed_mps: bike.supervisor.low_speed_mps
+    slip_hold_low_speed_factor: bike.supervisor.low_speed_hold_factor
   bounds:
     slip_safety_net_hold_factor: [0.3, 1.0]
     slip_safety_net_factor: [1.0, 3.0]
@@ -45,6 +48,8 @@ shared:
     slip_safety_net_recover_factor: [0.2, 1.2]
     slip_release_gate_factor: [0.0, 0.9]
     friction_runaway_margin: [0.9, 1.15]
+    slip_hold_low_speed_mps: [0.0, 8.0]
+    slip_hold_low_speed_factor: [0.1, 1.0]
 
 # tune --surfaces lift_off: the lift-off protection's thresholds (issue 11), one value for every
 # surface, the controller as a bike runs it (surface auto, two-wheel model: the pitch-safe supply

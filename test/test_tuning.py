@@ -243,6 +243,8 @@ def test_shared_genes_are_the_bike_pipelines_settings_for_every_surface():
     assert tuned.bike.supervisor.net_hold_factor == values['slip_safety_net_hold_factor']
     assert tuned.bike.supervisor.release_gate_factor == values['slip_release_gate_factor']
     assert tuned.bike.friction.runaway_margin == values['friction_runaway_margin']
+    assert tuned.bike.supervisor.low_speed_mps == values['slip_hold_low_speed_mps']
+    assert tuned.bike.supervisor.low_speed_hold_factor == values['slip_hold_low_speed_factor']
     assert tuned.bike.schedule_auto  # the gain table stays scheduled on the friction estimate
     assert tuning.gain_table([], seed=0) == {}
     with pytest.raises(ConfigError, match='shared'):

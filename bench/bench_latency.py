@@ -45,10 +45,10 @@ from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, QoSReliabilityPolicy, qos_profile_sensor_data
 
-from bench_plant import stop_processes
+from bench_plant import STOP_TIMEOUT_S
 from ebike_abs_controller.node_params import stamp_seconds
 from ebike_abs_msgs.msg import PlantState, ValveCommand, WheelSpeed
-from ebike_abs_tuner.graph_episode import resolve_executable
+from ebike_abs_tuner.graph_episode import resolve_executable, stop_processes
 
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 os.environ.setdefault('ROS_DOMAIN_ID', str(101 + os.getpid() % 100))
@@ -240,13 +240,13 @@ def run_idle(hot_path: HotPath | None, run: int) -> tuple[dict, dict | str]:
             'lost': IDLE_SAMPLES - len(steps),
         }
         if hot_path is None:
-            stop_processes([process])
+            stop_processes([process], STOP_TIMEOUT_S)
             return seen, log.read_text().strip()
         return seen, node_row(probe.diagnostics)
     finally:
         probe.close()
         context.try_shutdown()
-        stop_processes([process])
+        stop_processes([process], STOP_TIMEOUT_S)
         logs.cleanup()
 
 
@@ -295,7 +295,7 @@ def run_bike(hot_path: HotPath, run: int) -> tuple[dict, dict]:
     finally:
         probe.close()
         context.try_shutdown()
-        stop_processes(processes)
+        stop_processes(processes, STOP_TIMEOUT_S)
         logs.cleanup()
 
 
@@ -339,10 +339,10 @@ def run_bare_bike(run: int) -> tuple[str, str]:
         )  # fmt: skip
         if plant.returncode != 0:
             raise RuntimeError(f'bare realtime plant failed:\n{plant.stdout}{plant.stderr}')
-        stop_processes([controller, *others])
+        stop_processes([controller, *others], STOP_TIMEOUT_S)
         return controller_log.read_text().strip(), plant.stdout.strip()
     finally:
-        stop_processes([controller, *others])
+        stop_processes([controller, *others], STOP_TIMEOUT_S)
         logs.cleanup()
 
 

@@ -46,7 +46,7 @@ from ebike_abs_plant import bike_dynamics as bd
 from ebike_abs_plant.road import generate_profile, load_road_config
 from ebike_abs_plant.road_surface import segment_table
 from ebike_abs_plant.scenario import KMH_PER_MPS, lever_pressure_at, load_simulation_settings
-from ebike_abs_tuner.graph_episode import resolve_executable
+from ebike_abs_tuner.graph_episode import resolve_executable, stop_processes
 
 os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
 
@@ -55,6 +55,7 @@ TYRES = load_tyre_table()
 ROAD, ROAD_PSD = load_road_config()
 SIMULATION = load_simulation_settings()
 PERIOD_S = SIMULATION.control_period_s
+STOP_TIMEOUT_S = 10.0  # a node process gets this long after SIGINT, then SIGTERM
 
 
 def stop_distances(surface: str, count: int, substeps: int, road_class: str = 'A') -> np.ndarray:
@@ -152,18 +153,6 @@ class ApplyController:
             self.final_s = time.perf_counter()
 
 
-def stop_processes(processes: list[subprocess.Popen]) -> None:
-    """SIGINT to every process still running, then wait for each (killed after 10 s)."""
-    for process in processes:
-        if process.poll() is None:
-            process.send_signal(signal.SIGINT)
-    for process in processes:
-        try:
-            process.wait(timeout=10.0)
-        except subprocess.TimeoutExpired:
-            process.kill()
-
-
 def graph_run(surface: str, executor_kind: str, run: int) -> tuple[float, float, float]:
     """(simulated s, wall s from state 0 to the finished state, braking distance m)."""
     namespace = f'/bench{os.getpid()}_{run}'
@@ -201,7 +190,7 @@ def graph_run(surface: str, executor_kind: str, run: int) -> tuple[float, float,
             final.position_m,
         )
     finally:
-        stop_processes(processes)
+        stop_processes(processes, STOP_TIMEOUT_S)
         executor.remove_node(controller.node)
         controller.node.destroy_node()
         context.try_shutdown()
@@ -404,7 +393,7 @@ def cbm_episode_rtf(surface: str, combined: bool, run: int, one_process: bool = 
         distance = re.search(r'braking distance ([0-9.]+) m', text).group(1)
         return float(found.group(1)), distance
     finally:
-        stop_processes(processes)
+        stop_processes(processes, STOP_TIMEOUT_S)
         logs.cleanup()
 
 
@@ -457,7 +446,7 @@ def bare_lockstep_rtf(groups: list[str], run: int) -> float:
             raise RuntimeError(f'bare lock-step run failed:\n{plant.stdout}{plant.stderr}')
         return float(found.group(1))
     finally:
-        stop_processes(others)
+        stop_processes(others, STOP_TIMEOUT_S)
 
 
 def bench_bare_layouts() -> None:

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import itertools
 import os
-import signal
 import subprocess
 import sys
 import time
@@ -25,11 +24,13 @@ from ebike_abs_controller.commands import (
 )
 from ebike_abs_msgs.msg import PlantState, ValveCommand, WheelSpeed
 from ebike_abs_plant.plant_node import EXIT_LOCKSTEP_TIMEOUT
+from ebike_abs_tuner.graph_episode import stop_processes
 from ros_helpers import spin_until
 from test_bike_dynamics import brake, load_models
 
 EPISODE_TIMEOUT_S = 120.0
 EXIT_TIMEOUT_S = 30.0
+STOP_TIMEOUT_S = 5.0  # a node process gets this long after SIGINT
 _namespaces = itertools.count()
 
 
@@ -48,18 +49,6 @@ def start_node(module: str, namespace: str, log_path: Path, *params: str) -> sub
     env = {**os.environ, 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST', 'PYTHONUNBUFFERED': '1'}
     with log_path.open('w') as log:
         return subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env=env)
-
-
-def stop(processes: list[subprocess.Popen]) -> None:
-    for process in processes:
-        if process.poll() is None:
-            process.send_signal(signal.SIGINT)
-    for process in processes:
-        try:
-            process.wait(timeout=5.0)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait()
 
 
 class ApplyController:
@@ -121,7 +110,7 @@ def test_no_abs_wet_stop_matches_the_core(ros_context, ros_executor, tmp_path):
         assert plant.returncode == 0, plant_log
         assert 'episode 1 finished' in plant_log
     finally:
-        stop(processes)
+        stop_processes(processes, STOP_TIMEOUT_S)
         ros_executor.remove_node(controller.node)
         controller.node.destroy_node()
 

@@ -10,14 +10,15 @@ from __future__ import annotations
 import pytest
 
 from ebike_abs_plant import simulated_bike
+from ebike_abs_tuner.graph_episode import stop_processes
 from ros_helpers import private_context, spin_until
 from test_bike_dynamics import brake, load_models
 from test_plant_graph import (
     EPISODE_TIMEOUT_S,
     EXIT_TIMEOUT_S,
+    STOP_TIMEOUT_S,
     ApplyController,
     start_node,
-    stop,
     unique_namespace,
 )
 
@@ -43,7 +44,7 @@ def test_one_process_wet_stop_matches_the_core(ros_context, ros_executor, tmp_pa
         assert done, f'the episode did not finish:\n{log}'
         assert bike.returncode == 0, log
     finally:
-        stop([bike])
+        stop_processes([bike], STOP_TIMEOUT_S)
         ros_executor.remove_node(controller.node)
         controller.node.destroy_node()
     assert {'plant', 'wheel_speed_sensor', 'valve_actuator'} <= names

@@ -26,8 +26,9 @@ from ebike_abs_controller.node_params import seconds_stamp, stamp_seconds
 from ebike_abs_msgs.msg import PlantState, ValveCommand, ValveState
 from ebike_abs_plant import valve_timing as vt
 from ebike_abs_plant.valve_actuator_node import ValveActuatorNode, load_fail_safe_settings
+from ebike_abs_tuner.graph_episode import stop_processes
 from ros_helpers import spin_until, wait_for_match
-from test_plant_graph import start_node, stop, unique_namespace
+from test_plant_graph import STOP_TIMEOUT_S, start_node, unique_namespace
 
 REPLY_TIMEOUT_S = 5.0
 KILL_TO_FAIL_SAFE_S = 0.030  # issue 12: reported within 30 ms of the controller's death
@@ -295,4 +296,4 @@ def test_killing_the_controller_during_a_release_restores_rider_braking(
             history()
         )
     finally:
-        stop(processes)
+        stop_processes(processes, STOP_TIMEOUT_S)

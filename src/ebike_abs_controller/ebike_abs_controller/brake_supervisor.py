@@ -21,9 +21,10 @@ stable side of its peak: a road bump or sensor noise moved the wheel, not a run-
 ``low_speed_hold_factor`` x the peak slip instead of ``net_hold_factor``: a margin below the
 force peak. At low speed a tone wheel's edges come far apart (48 teeth at 4 m/s: one every
 11 ms), while a wheel held near its peak through a load dip of a rough road (measured: the front
-load falling 24 % in 25 ms on a class B road) runs from the peak into lock within one tooth
-period; the release then needs 0.2-0.3 s at 110 bar/s, because the sliding tyre and the load it
-has lost with the deceleration free the wheel only far below the pressure that locked it.
+load falling 24 % in 25 ms on a class B road) runs from the peak into lock before the edges tell
+(37 ms, the first edge that shows it 20 ms in, at a slip of -0.23); the release then needs
+0.2-0.3 s at 110 bar/s, because the sliding tyre and the load it has lost with the deceleration
+free the wheel only far below the pressure that locked it.
 It acts once the tyre has limited the pressure in this stop (a slip hold at the peak or a
 safety-net release; not a CBM release, which a bump fires too): on a dry road whose tyre takes
 the whole supply the margin would only cost distance. This hold is short of the peak, so it is

@@ -57,7 +57,7 @@ import signal
 import subprocess
 import tempfile
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -775,8 +775,11 @@ def _stop_recorder(processes: list[_NodeProcess]) -> None:
                 process.popen.wait()
 
 
-def _stop_processes(processes: list[_NodeProcess], sigint_timeout_s: float) -> None:
-    """SIGINT the processes, then SIGTERM and SIGKILL those still running after the timeouts."""
+def stop_processes(processes: Sequence[subprocess.Popen], sigint_timeout_s: float) -> None:
+    """SIGINT, then SIGTERM and SIGKILL to the processes still running after each timeout.
+
+    ``sigint_timeout_s`` after SIGINT, SIGTERM_TIMEOUT_S after each of the others.
+    """
     for sig, timeout_s in (
         (signal.SIGINT, sigint_timeout_s),
         (signal.SIGTERM, SIGTERM_TIMEOUT_S),
@@ -787,13 +790,13 @@ def _stop_processes(processes: list[_NodeProcess], sigint_timeout_s: float) -> N
             return
         for process in running:
             try:
-                process.popen.send_signal(sig)
+                process.send_signal(sig)
             except ProcessLookupError:
                 pass
         deadline = time.monotonic() + timeout_s
         for process in running:
             try:
-                process.popen.wait(timeout=max(0.0, deadline - time.monotonic()))
+                process.wait(timeout=max(0.0, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
                 pass
 
@@ -1052,7 +1055,7 @@ def run_graph_episode(
         raise
     finally:
         try:
-            _stop_processes(processes[:4], SIGINT_TIMEOUT_S)
+            stop_processes([process.popen for process in processes[:4]], SIGINT_TIMEOUT_S)
             _stop_recorder(processes[4:])
         finally:
             observer.close()

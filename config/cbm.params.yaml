@@ -102,7 +102,7 @@
     # fail-safe (node only): APPLY while the wheel-speed stream is faulty
     sensor_timeout_s: 0.05            # no valid sample for longer than this: fault
     rear_timeout_s: 0.05              # no rear sample for this long: front-only (rear absent)
-    rear_wait_s: 0.02                 # lock-step: a front sample waits this long for its rear
+    rear_wait_s: 0.2                  # lock-step: a front sample waits this long for its rear (wall clock)
     fault_recovery_samples: 5         # consecutive valid samples that clear a fault
     status_rate_hz: 50.0              # /abs/status and /diagnostics (read-only)
     # deadline watch (node only, read-only): latency from a sample's stamp to its command

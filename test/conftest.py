@@ -8,7 +8,8 @@ another run or the other worker on the same host.
 Fixtures for other test modules:
 
 - ``ros_context``: a private, initialised ``rclpy.Context``, shut down after the test.
-- ``ros_executor``: a SingleThreadedExecutor bound to ``ros_context``.
+- ``ros_executor``: a SingleThreadedExecutor bound to ``ros_context`` (an EventsExecutor, the
+  nodes' own, with ``@pytest.mark.parametrize('ros_executor', ['events'], indirect=True)``).
 - ``make_node``: ``make_node('name', **node_kwargs)`` creates a Node in ``ros_context``, adds it to
   ``ros_executor`` and destroys it after the test.
 - ``repo_root``: the repository root (a ``pathlib.Path``).
@@ -45,6 +46,7 @@ from pathlib import Path  # noqa: E402
 
 import pytest  # noqa: E402
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
+from rclpy.experimental import EventsExecutor  # noqa: E402
 from rclpy.node import Node  # noqa: E402
 
 from ros_helpers import private_context  # noqa: E402
@@ -65,8 +67,10 @@ def ros_context():
 
 
 @pytest.fixture
-def ros_executor(ros_context):
-    executor = SingleThreadedExecutor(context=ros_context)
+def ros_executor(ros_context, request):
+    """SingleThreadedExecutor, or the nodes' EventsExecutor with ``indirect`` param 'events'."""
+    kind = getattr(request, 'param', 'single_threaded')
+    executor = (EventsExecutor if kind == 'events' else SingleThreadedExecutor)(context=ros_context)
     try:
         yield executor
     finally:

@@ -3,6 +3,7 @@
 import dataclasses
 import math
 import shutil
+import time
 
 import numpy as np
 import pytest
@@ -387,6 +388,41 @@ def test_in_lock_step_a_front_sample_waits_for_the_rear_sample_of_its_step(cbm_p
     assert len(peer.commands) == answered
     assert spin_until(peer.executor, lambda: len(peer.commands) > answered, 10.0)
     assert peer.commands[-1].step == count
+
+
+@pytest.mark.parametrize('ros_executor', ['single_threaded', 'events'], indirect=True)
+def test_in_lock_step_a_stalled_node_still_pairs_a_front_sample_with_its_rear(cbm_peer):
+    """A node that stalls (a loaded machine) while a front sample waits must not count the stall
+    as the rear's lateness: the rear that came in meanwhile is taken before the wait ends.
+
+    In the SingleThreadedExecutor the overdue timer and the rear sample are ready together after
+    the stall and the timer runs first; the EventsExecutor (the nodes' own) must pair as well."""
+    peer = cbm_peer(use_sim_time=True, rear_wait_s=0.02)
+    rear_publisher = peer.peer.create_publisher(
+        WheelSpeed, 'rear_wheel/speed', qos_profile_sensor_data
+    )
+    assert wait_for_match(peer.executor, rear_publisher)
+    count = 30
+    front_radps = decelerating_trace(count, decel_mps2=40.0)
+    rear_radps = decelerating_trace(count, decel_mps2=8.0)
+    settings = load_controller_settings()
+    same_step, previous_step = (Controller(settings.controller_params('cbm')) for _ in range(2))
+    for k in range(count):
+        same_step.step(k * PERIOD_S, wheel_sample(front_radps[k]), wheel_sample(rear_radps[k]))
+        previous_step.step(
+            k * PERIOD_S, wheel_sample(front_radps[k]), wheel_sample(rear_radps[max(k - 1, 0)])
+        )
+        answered = len(peer.commands)
+        peer.publisher.publish(peer.message(k, k * PERIOD_S, front_radps[k]))  # front first
+        spin_until(peer.executor, lambda: False, 0.005)  # the node takes it and waits
+        rear_publisher.publish(peer.message(k, k * PERIOD_S, rear_radps[k]))
+        time.sleep(0.04)  # the node stalls for twice rear_wait_s: its rear is there meanwhile
+        assert spin_until(peer.executor, lambda n=answered: len(peer.commands) > n, REPLY_TIMEOUT_S)
+        assert peer.commands[-1].step == k
+        # step 0 has no older rear, so it does not wait: let the node take its rear now
+        spin_until(peer.executor, lambda: False, 0.02)
+    assert previous_step.reference_speed_mps != same_step.reference_speed_mps
+    assert peer.node.controller.reference_speed_mps == same_step.reference_speed_mps
 
 
 @pytest.mark.parametrize(

@@ -68,7 +68,9 @@ def test_replay_with_the_recorded_settings_reproduces_the_commands(episode, tmp_
     assert summary['command_topic'] == '/abs/valve_command'
     assert summary['samples'] == episode.trace['step'].size
     assert summary['commands_compared'] >= 0.99 * summary['samples']
-    assert summary['command_match_fraction'] >= 0.999
+    assert summary['command_match_fraction'] >= 0.999, (
+        f'the replay departs from the recording at {summary["first_differing_command_s"]} s'
+    )
     assert summary['releases'] == summary['recorded_releases'] == episode.kpis['release_cycles']
     phases = summary['phase_samples']
     assert phases['RELEASE'] + phases['HOLD'] > 0.1 * summary['samples'], (
@@ -92,6 +94,8 @@ def test_replay_with_other_gains_commands_otherwise(episode, tmp_path, capsys):
     assert code == 0
     assert summary['releases'] > summary['recorded_releases'], 'P1 at 5 m/s^2 fires often'
     assert summary['command_match_fraction'] < 0.99
+    # the first command that differs is a release the recorded run did not send
+    assert 0.0 < summary['first_differing_command_s'] <= summary['first_release_s']
     # --compare with a cbm parameters file: round 1's controller (mode thesis) on the same ride
     round1 = tmp_path / 'round1.yaml'
     round1.write_text('/**:\n  ros__parameters:\n    mode: thesis\n')
@@ -204,6 +208,7 @@ def test_a_single_wheel_topic_of_any_name_is_the_front_wheel(tmp_path, capsys):
     assert code == 0 and summary['front_topic'] == '/logger/ws'
     assert summary['command_topic'] == '/bike/modulator/command'
     assert summary['command_match_fraction'] == 1.0, 'no release at k1 500: all APPLY'
+    assert summary['first_differing_command_s'] is None
 
 
 def test_old_namespaced_episode_bags_are_found(tmp_path):

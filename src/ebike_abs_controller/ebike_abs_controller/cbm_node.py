@@ -8,8 +8,9 @@ Topics (names relative to the node's namespace, except ``/diagnostics``):
   runs front-only and says so (``AbsStatus.rear_reference`` false). In lock-step
   (``use_sim_time``) the rear of a step is published before its front, but two topics may
   arrive in either order: a front sample whose rear is still on its way (the newest rear is one
-  step older) waits for it, at most ``rear_wait_s`` of wall-clock time, so every step pairs with
-  its own rear sample as in the batch runner;
+  step older) waits for it, at most ``rear_wait_s`` of wall-clock time (plus one tick of a
+  quarter of it, so that a rear sample that came in while the node itself stalled is taken
+  first), so every step pairs with its own rear sample as in the batch runner;
 * publishes ``abs/valve_command`` (ebike_abs_msgs/ValveCommand, reliable, depth 10) for *every*
   sample, with the sample's ``header`` (stamp, frame) and ``step``: the plant's lock-step
   handshake matches commands to samples by them;
@@ -881,9 +882,13 @@ class CbmNode(AbsControllerNode):
 
     def __init__(self, **node_options: Any) -> None:
         defaults = load_ros_parameters()
+        names = ('rear_timeout_s', 'rear_wait_s')
+        if missing := [name for name in names if name not in defaults]:
+            where = f'{controller_params_path()}:ros__parameters'
+            raise ConfigError(f'{where}: missing key(s) {missing}')
         rear_specs = [
-            ParameterSpec(name, float(defaults.get(name, default)), DESCRIPTIONS[name], 0.001, 10.0)
-            for name, default in (('rear_timeout_s', 0.05), ('rear_wait_s', 0.02))
+            ParameterSpec(name, float(defaults[name]), DESCRIPTIONS[name], 0.001, 10.0)
+            for name in names
         ]
         super().__init__(NODE_NAME, CBM_SETTINGS, rear_specs, **node_options)
         # the newest rear samples: (step, arrival time on the node clock, (1,) sample array)
@@ -892,6 +897,8 @@ class CbmNode(AbsControllerNode):
         # lock-step: the front sample waiting for its rear (header, step, since: monotonic s)
         self._waiting_front: tuple[Header, int, float] | None = None
         self._waits_for_rear = bool(self.get_parameter('use_sim_time').value)
+        # the waiting step the timer found overdue: answered at its next tick
+        self._overdue_step: int | None = None
         if self._waits_for_rear:
             self.create_timer(
                 float(self.get_parameter('rear_wait_s').value) / 4.0,
@@ -921,12 +928,22 @@ class CbmNode(AbsControllerNode):
         self._answer(header, step, self._front_sample, math.nan, self._rear_for(step))
 
     def _answer_overdue_front(self) -> None:
-        """Steady-clock timer (lock-step only): the rear of a step did not come in rear_wait_s."""
-        if self._waiting_front is not None and (
-            time.monotonic() - self._waiting_front[2]
-            >= float(self.get_parameter('rear_wait_s').value)
+        """Steady-clock timer (lock-step only): the rear of a step did not come in rear_wait_s.
+
+        Answered at the tick after the one that finds the wait overdue: a node that stalled
+        (a loaded machine) wakes with the timer and the rear sample ready at once, and rclpy's
+        executors may run the timer first (SingleThreadedExecutor always does). The rear sample
+        that came in during the stall is taken in between, so the stall is not the rear's delay.
+        """
+        waiting = self._waiting_front
+        if waiting is None or (
+            time.monotonic() - waiting[2] < float(self.get_parameter('rear_wait_s').value)
         ):
+            return
+        if self._overdue_step == waiting[1]:
             self._answer_waiting_front()
+        else:
+            self._overdue_step = waiting[1]
 
     def _rear_for(self, step: int) -> np.ndarray | None:
         """The rear sample paired with front step ``step``, or None (absent or stale).

@@ -19,7 +19,8 @@ and replays them open-loop through the ``cbm`` node's controller core
 Prints the samples, the releases and their moments, the phases, the friction estimate and, when
 the bag holds the ``abs/valve_command`` that was sent, how often the replayed command equals it
 (``--json``: the keys ``samples``, ``releases``, ``command_match_fraction`` (null without
-commands), ``first_release_s``, ``friction_estimate_final``, ...). ``--compare FILE`` replays a
+commands), ``first_differing_command_s``, ``first_release_s``, ``friction_estimate_final``,
+...). ``--compare FILE`` replays a
 second gain file (in place of ``--gains``) on the same bag, side by side. Writes ``replay.json``
 and ``replay.png`` (wheel speeds, estimated deceleration, recorded and replayed commands) to
 ``--output`` (default: the directory holding the bag). Bad input is one line on stderr and exit
@@ -288,6 +289,7 @@ def summary_table(summary: Mapping[str, Any]) -> str:
          + (' ...' if len(s['release_times_s']) > 8 else '')),
         ('commands equal to recorded', lambda s: '-' if s['command_match_fraction'] is None
          else f'{100.0 * s["command_match_fraction"]:.2f} % of {s["commands_compared"]}'),
+        ('first differing command [s]', lambda s: _format(s['first_differing_command_s'])),
         ('friction estimate (final)', lambda s: _format(s['friction_estimate_final'])),
         ('phases (samples)', lambda s: ', '.join(
             f'{name} {count}' for name, count in s['phase_samples'].items() if count)),

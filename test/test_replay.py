@@ -19,7 +19,13 @@ from ebike_abs_controller.wheel_sample import WHEEL_SAMPLE_DTYPE
 from ebike_abs_plant.scenario import load_simulation_settings
 from ebike_abs_tuner import analyze, replay
 from ebike_abs_tuner import graph_episode as ge
-from ebike_abs_tuner.bag_io import BagWriter, make_typestore, read_custom_data, read_run_trace
+from ebike_abs_tuner.bag_io import (
+    BagWriter,
+    make_typestore,
+    read_bag,
+    read_custom_data,
+    read_run_trace,
+)
 from ebike_abs_tuner.batch_runner import BatchRunner
 from ebike_abs_tuner.supply_bound import supply_bound
 from ebike_abs_tuner.wheel_streams import WheelStream, paired_rear_indices, read_ride
@@ -35,6 +41,18 @@ def episode(tmp_path_factory):
     scenario = load_simulation_settings().default_scenario.with_changes(surface='wet')
     request = ge.EpisodeRequest(scenario, controller='cbm', bag_path=root / 'wet-abs' / 'bag')
     return ge.run_graph_episode(request)
+
+
+def recorded_status_near(bag_path, time_s):
+    """What the node reported around ``time_s`` (its last AbsStatus before it and the faults)."""
+    if time_s is None:
+        return 'no differing command'
+    status = read_bag(bag_path, ['/abs/status'])['/abs/status']
+    before = np.flatnonzero(status.header_stamp_s <= time_s)
+    fields = ('phase', 'fault_code', 'rear_reference', 'reference_speed_mps', 'release_count')
+    last = {name: status[name][before[-1]].item() for name in fields} if before.size else None
+    faults = status.header_stamp_s[status['fault_code'] != 0]
+    return f'last status before it: {last}; statuses with a fault at {faults[:5].tolist()} s'
 
 
 def run_replay(capsys, *arguments):
@@ -68,8 +86,10 @@ def test_replay_with_the_recorded_settings_reproduces_the_commands(episode, tmp_
     assert summary['command_topic'] == '/abs/valve_command'
     assert summary['samples'] == episode.trace['step'].size
     assert summary['commands_compared'] >= 0.99 * summary['samples']
+    first_differing_s = summary['first_differing_command_s']
     assert summary['command_match_fraction'] >= 0.999, (
-        f'the replay departs from the recording at {summary["first_differing_command_s"]} s'
+        f'the replay departs from the recording at {first_differing_s} s; '
+        + recorded_status_near(episode.bag_path, first_differing_s)
     )
     assert summary['releases'] == summary['recorded_releases'] == episode.kpis['release_cycles']
     phases = summary['phase_samples']

@@ -351,6 +351,33 @@ def test_timeout_runs_on_simulated_time(cbm_peer):
     peer.wait_status(lambda s: s.fault_code == AbsStatus.FAULT_SENSOR_TIMEOUT)
 
 
+def test_in_simulated_time_a_clock_that_comes_late_does_not_age_the_samples(cbm_peer):
+    """The node's /clock may start after its samples (another publisher, matched later): its
+    jump from 0 to the samples' time must not raise a sensor timeout or drop the rear stream,
+    since each sample counts as received at its stamp, as replay has it."""
+    peer = cbm_peer(use_sim_time=True, sensor_timeout_s=0.05, rear_timeout_s=0.05)
+    rear_publisher = peer.peer.create_publisher(
+        WheelSpeed, 'rear_wheel/speed', qos_profile_sensor_data
+    )
+    clock = peer.peer.create_publisher(Clock, '/clock', 10)
+    assert wait_for_match(peer.executor, rear_publisher) and wait_for_match(peer.executor, clock)
+    count = 80
+    omega = decelerating_trace(count + 1, decel_mps2=5.0)
+    for k in range(count):  # 80 ms of samples while the node's clock stays at 0
+        rear_publisher.publish(peer.message(k, k * PERIOD_S, omega[k]))
+        peer.send(k, k * PERIOD_S, omega[k])
+    assert peer.node.get_clock().now().nanoseconds == 0
+    assert peer.node.controller.rear_reference
+    clock.publish(Clock(clock=seconds_stamp(count * PERIOD_S)))  # the clock arrives
+    assert spin_until(peer.executor, lambda: peer.node.get_clock().now().nanoseconds > 0, 5.0)
+    spin_until(peer.executor, lambda: False, 0.1)  # the watchdog runs on the clock's jump
+    rear_publisher.publish(peer.message(count, count * PERIOD_S, omega[count]))
+    assert peer.send(count, count * PERIOD_S, omega[count]).command == ValveCommand.APPLY
+    assert not peer.node.fault_monitor.faulted
+    assert not [s for s in peer.statuses if s.fault_code != AbsStatus.FAULT_NONE]
+    assert peer.node.controller.rear_reference, 'the rear sample of the step is not stale'
+
+
 def test_in_lock_step_a_front_sample_waits_for_the_rear_sample_of_its_step(cbm_peer):
     """Two topics may arrive in either order: a front sample that comes before the rear sample
     of its step is answered with that rear sample, as the batch runner pairs them."""

@@ -25,7 +25,8 @@ Each sample goes through :class:`~ebike_abs_controller.fault_monitor.FaultMonito
 :class:`~ebike_abs_controller.controller.Controller` (the same compiled kernel as the batch runner).
 Fail-safe: a NaN, infinite or negative speed, a non-finite or out-of-order stamp, or no valid
 sample for ``sensor_timeout_s`` (checked by a timer on the node's clock, so with
-``use_sim_time`` the timeout is in simulated time) raises a fault: the node commands APPLY (plain
+``use_sim_time`` the timeout is in simulated time, where a sample counts as received at its
+stamp, as ``replay`` has it) raises a fault: the node commands APPLY (plain
 rider braking), reports the fault with its reason on ``abs/status`` (phase FAULT) and
 ``/diagnostics`` (level ERROR), counts rejected samples and restarts the controller; the fault
 clears after ``fault_recovery_samples`` valid samples.
@@ -396,9 +397,8 @@ class AbsControllerNode(Node):
         self._last_fault_code = self._monitor.fault_code
         self._front_sample = wheel_sample(0.0, valid=False)
         deadline_settings, self._hot_path = self._declare_start_up_settings()
-        self._deadline = DeadlineMonitor(
-            deadline_settings, check_deadline=not self.get_parameter('use_sim_time').value
-        )
+        self._sim_time = bool(self.get_parameter('use_sim_time').value)
+        self._deadline = DeadlineMonitor(deadline_settings, check_deadline=not self._sim_time)
         self._gc = GcSchedule(self._hot_path.gc_collect_period_s)
         self._status_job = GapJob(self._publish_status)
         self._warm_up()
@@ -653,6 +653,18 @@ class AbsControllerNode(Node):
     def _now_s(self) -> float:
         return self.get_clock().now().nanoseconds * 1e-9
 
+    def _receipt_s(self, stamp_s: float) -> float:
+        """When a sample stamped ``stamp_s`` counts as received, on the watchdog's clock.
+
+        On the wall clock: now. In simulated time: its stamp, the simulated moment it was sent
+        (as ``replay`` times it). The node clock follows ``/clock``, another publisher's topic: its
+        subscription may match after the samples' (discovery on a loaded machine), and a clock
+        that jumps from 0 to the samples' time would make the received samples look 50 ms old.
+        """
+        if not self._sim_time:
+            return self._now_s()
+        return stamp_s if math.isfinite(stamp_s) else -math.inf
+
     def _answer(
         self,
         header: Header,
@@ -679,7 +691,7 @@ class AbsControllerNode(Node):
             self._deadline.restart_intervals()
             self._failsafe_step = None
         stamp_s = stamp_seconds(header.stamp)
-        if self._monitor.check_sample(stamp_s, omega_radps, valid, self._now_s()):
+        if self._monitor.check_sample(stamp_s, omega_radps, valid, self._receipt_s(stamp_s)):
             self._controller.step(stamp_s, front, rear, true_slip=true_slip)
             if valid:
                 self._last_speed_radps = omega_radps
@@ -915,7 +927,9 @@ class CbmNode(AbsControllerNode):
     def _on_rear_wheel_speed(self, sample: WheelSpeed) -> None:
         rear = wheel_sample(0.0, valid=False)
         sample_from_message(sample, rear)
-        self._rear_samples.append((int(sample.step), self._now_s(), rear))
+        self._rear_samples.append(
+            (int(sample.step), self._receipt_s(stamp_seconds(sample.header.stamp)), rear)
+        )
         waiting = self._waiting_front
         if waiting is not None and waiting[1] == int(sample.step):
             self._waiting_front = None
@@ -925,7 +939,8 @@ class CbmNode(AbsControllerNode):
         """Answer the front sample still waiting for its rear, with the newest older rear."""
         header, step, _ = self._waiting_front
         self._waiting_front = None
-        self._answer(header, step, self._front_sample, math.nan, self._rear_for(step))
+        rear = self._rear_for(step, stamp_seconds(header.stamp))
+        self._answer(header, step, self._front_sample, math.nan, rear)
 
     def _answer_overdue_front(self) -> None:
         """Steady-clock timer (lock-step only): the rear of a step did not come in rear_wait_s.
@@ -945,15 +960,15 @@ class CbmNode(AbsControllerNode):
         else:
             self._overdue_step = waiting[1]
 
-    def _rear_for(self, step: int) -> np.ndarray | None:
-        """The rear sample paired with front step ``step``, or None (absent or stale).
+    def _rear_for(self, step: int, stamp_s: float) -> np.ndarray | None:
+        """The rear sample paired with front step ``step`` stamped ``stamp_s``, or None.
 
         The newest rear sample with a step at most the front's (in lock-step the rear is
-        published before the front of the same step), else the newest; none younger than
-        ``rear_timeout_s`` on the node clock: the rear stream is absent.
+        published before the front of the same step), else the newest; none received within
+        ``rear_timeout_s`` before the front (:meth:`_receipt_s`): the rear stream is absent.
         """
         timeout_s = float(self.get_parameter('rear_timeout_s').value)
-        now_s = self._now_s()
+        now_s = self._receipt_s(stamp_s)
         chosen = None
         for rear_step, arrived_s, rear in reversed(self._rear_samples):
             if now_s - arrived_s > timeout_s:
@@ -978,7 +993,7 @@ class CbmNode(AbsControllerNode):
                 return  # a retransmission of the sample that waits for its rear
             self._answer_waiting_front()  # a newer front came first: answer the old one now
         sample_from_message(sample, self._front_sample)
-        rear = self._rear_for(step)
+        rear = self._rear_for(step, stamp_seconds(sample.header.stamp))
         if self._waits_for_rear and rear is not None and self._rear_samples[-1][0] == step - 1:
             self._waiting_front = (sample.header, step, time.monotonic())
             return

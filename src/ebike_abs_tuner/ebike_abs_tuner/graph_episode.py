@@ -17,10 +17,11 @@
 Every process gets ``--ros-args -p use_sim_time:=true -r __ns:=/<ns> -r /clock:=/<ns>/clock
 -r /diagnostics:=/<ns>/diagnostics`` with a namespace unique to the episode, so several episodes
 share one ROS domain without hearing each other. An observer node in this process (a private
-rclpy context) waits until every publisher and subscription of the loop (and of the recorder) is
-in the ROS graph, its own and the recorder's subscriptions have matched their publishers and the
-plant's ``~/start`` service is there; it then starts the episode, follows ``plant/state`` and
-``abs/valve_command`` to collect the trace, and reports progress through a callback. When the
+rclpy context) waits until every publisher and subscription of the loop (and of the recorder; the
+controller's ``/clock`` subscription too) is in the ROS graph, its own and the recorder's
+subscriptions have matched their publishers and the plant's ``~/start`` service is there; it
+then starts the episode, follows ``plant/state`` and ``abs/valve_command`` to collect the trace,
+and reports progress through a callback. When the
 plant reports ``finished`` (and, when recording, the recorder's status shows it has written every
 state), the processes are stopped (SIGINT, then SIGTERM and SIGKILL after timeouts; always, also
 on errors) and the KPIs are computed with :func:`ebike_abs_tuner.kpis.compute_kpis`. The recorder
@@ -506,7 +507,8 @@ def episode_launches(
         controller.executable,
         parameters,
         config_path(CONTROLLER_PACKAGE, CONTROLLER_PARAMS_FILE),
-        subscribes=controller.subscribes,
+        # its clock too: a controller whose /clock comes after its samples runs on a clock at 0
+        subscribes=(*controller.subscribes, CLOCK_TOPIC),
         publishes=(COMMAND_TOPIC, STATUS_TOPIC),
     )
     launches = [plant, sensor, actuator, control]

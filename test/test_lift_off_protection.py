@@ -6,9 +6,12 @@ with the lift-off protection it must stop with the rear down, within 5 % of the 
 bound (the shortest stop any valve controller can reach without lifting the rear).
 """
 
+import json
+
 import pytest
 
 from ebike_abs_controller.controller import load_controller_settings
+from ebike_abs_tuner import simulate
 from ebike_abs_tuner.batch_runner import BatchRunner
 from ebike_abs_tuner.supply_bound import supply_bound
 
@@ -76,3 +79,15 @@ def test_on_snow_and_ice_the_tyre_not_the_pitch_limits(runner, surface):
     assert result.episode(0)['rear_lift_time_s'] == 0.0
     two_m, single_m = result.braking_distance_m
     assert two_m == pytest.approx(single_m, rel=0.01)
+
+
+def test_simulate_can_run_the_bike_controller_without_the_protection(capsys):
+    """``simulate --no-lift-off-protection``: issue 9's acceptance setting from the command line
+    (the dry flat stop then pitches over, as the batch runner's protection-off run does)."""
+
+    def pitch_over(*flags):
+        assert simulate.main(['--surface', 'dry', '--road', 'flat', '--json', *flags]) == 0
+        return json.loads(capsys.readouterr().out)['pitch_over']
+
+    assert pitch_over() is False
+    assert pitch_over('--no-lift-off-protection') is True

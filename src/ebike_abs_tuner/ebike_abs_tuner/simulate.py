@@ -9,6 +9,7 @@ Examples::
     simulate --surface ice --abs on --controller oracle --road flat
     simulate --surface wet --mode thesis --gains wet --k1 16.38 --k2 0.001 --window-s 0.85
     simulate --surface dry --rear-brake-bar 30 --rear-brake-rise-s 0.2   # with the rear brake
+    simulate --surface ice --road flat --mu-jump 1:wet --model single_wheel --no-lift-off-protection
 
 Defaults are the realistic setting: tone-wheel sensors on both wheels (``--sensor``), the bike
 controller (``--mode bike``) that is not told the surface (``--gains auto``: the gains follow its
@@ -111,6 +112,12 @@ def build_parser() -> argparse.ArgumentParser:
         help='plant model (default two_wheel: rear lift-off and pitch-over; single_wheel: the '
         "thesis's front wheel)",
     )
+    parser.add_argument(
+        '--no-lift-off-protection',
+        action='store_true',
+        help="the bike controller without its lift-off protection (issue 9's acceptance setting, "
+        'with --model single_wheel)',
+    )
     parser.add_argument('--json', action='store_true', help='print the KPIs as one JSON object')
     return parser
 
@@ -153,6 +160,8 @@ def run(args: argparse.Namespace) -> dict[str, object]:
     overrides: dict[str, object] = dict(gains)
     if args.mode is not None:
         overrides['mode'] = args.mode
+    if args.no_lift_off_protection:
+        overrides['lift_off_protection'] = False
     if args.gains is not None:
         overrides['surface'] = args.gains
     elif kind == 'oracle' or args.mode == 'thesis':

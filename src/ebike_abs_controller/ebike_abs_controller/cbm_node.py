@@ -903,7 +903,7 @@ class CbmNode(AbsControllerNode):
             for name in names
         ]
         super().__init__(NODE_NAME, CBM_SETTINGS, rear_specs, **node_options)
-        # the newest rear samples: (step, arrival time on the node clock, (1,) sample array)
+        # the newest rear samples: (step, receipt time (_receipt_s), (1,) sample array)
         self._rear_samples: deque[tuple[int, float, np.ndarray]] = deque(maxlen=REAR_BUFFER)
         self._rear_present = False
         # lock-step: the front sample waiting for its rear (header, step, since: monotonic s)

@@ -319,12 +319,12 @@ def test_episode_finishes_and_restarts(ros_context, ros_executor, make_node, add
 def test_lockstep_timeout_fails_loudly():
     with private_context() as context:
         executor = SingleThreadedExecutor(context=context)
+        started = time.monotonic()  # before the node: its timeout runs from its construction on
         plant = PlantNode(
             context=context,
             parameter_overrides=overrides(lockstep_timeout_s=0.3, wait_for_subscribers=0),
         )
         executor.add_node(plant)
-        started = time.monotonic()
         assert spin_until(executor, lambda: stop_requested(plant), TIMEOUT_S)
         assert time.monotonic() - started >= 0.3
         assert plant.phase is Phase.FAILED and plant.exit_code == EXIT_LOCKSTEP_TIMEOUT

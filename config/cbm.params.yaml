@@ -68,7 +68,7 @@
     slip_safety_net: true
     slip_safety_net_factor: 1.5
     slip_safety_net_time_s: 0.01
-    slip_safety_net_recover_factor: 0.8
+    slip_safety_net_recover_factor: 1.0   # session 7: 0.8 -> 1.0, chosen on training roads (README)
     slip_safety_net_hold_factor: 0.7
     # a CBM release while the slip is within this x the peak slip becomes HOLD (0: never)
     slip_release_gate_factor: 0.5

@@ -102,7 +102,7 @@ class ReplayTrace:
         return float(np.mean(self.command[compared] == self.recorded_command[compared]))
 
     @property
-    def first_differing_s(self) -> float | None:
+    def first_differing_command_s(self) -> float | None:
         """Time of the first step whose replayed command is not the recorded one (None: none)."""
         if self.recorded_command is None:
             return None
@@ -130,7 +130,7 @@ class ReplayTrace:
             'first_release_s': release_times_s[0] if release_times_s else None,
             'command_match_fraction': self.command_match_fraction,
             'commands_compared': compared,
-            'first_differing_command_s': self.first_differing_s,
+            'first_differing_command_s': self.first_differing_command_s,
             'recorded_releases': None if recorded is None else _release_count(recorded),
             'phase_samples': phases,
             'friction_estimate_final': final_friction,

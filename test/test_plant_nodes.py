@@ -13,8 +13,6 @@ import time
 
 import numpy as np
 import pytest
-from rclpy.clock import Clock as SteadyClock
-from rclpy.clock import ClockType
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -710,25 +708,36 @@ def test_plant_node_state_matches_the_core(ros_context, ros_executor, make_node,
 
 
 def test_events_executor_keeps_sim_time_timers_regular():
-    """A /clock-driven timer of a node spun by spin(make_executor()) fires every period."""
+    """A /clock-driven timer of a node spun by spin(make_executor()) fires every period.
+
+    The clock advances as a lock-step graph drives it: 2 ms of simulated time per step, the next
+    step once the node's clock has the last one (a wall-clock feeder made the test depend on the
+    machine: after a stall of the loaded VM the node got one jump over several periods).
+    """
     with private_context() as clock_context, private_context() as context:
         clock_node = Node('clock_source', context=clock_context)
         clock_publisher = clock_node.create_publisher(Clock, '/clock', 10)
-        ticks = {'k': 0}
-
-        def tick() -> None:
-            # 2 ms of simulated time per wall-clock millisecond, as a fast lock-step graph
-            ticks['k'] += 1
-            clock_publisher.publish(Clock(clock=seconds_stamp(ticks['k'] * 2 * PERIOD_S)))
-
-        clock_node.create_timer(PERIOD_S, tick, clock=SteadyClock(clock_type=ClockType.STEADY_TIME))
-        clock_executor = SingleThreadedExecutor(context=clock_context)
-        clock_executor.add_node(clock_node)
-        stopped = threading.Event()
-        feeder = threading.Thread(target=lambda: spin_until(clock_executor, stopped.is_set, 60.0))
         user = Node(
             'sim_time_user', context=context, parameter_overrides=overrides(use_sim_time=True)
         )
+        stopped = threading.Event()
+
+        def feed() -> None:
+            step = 0
+            while not stopped.is_set():
+                step += 1
+                target_ns = step * round(2 * PERIOD_S * 1e9)
+                # sent again until the node has it: the first ones may precede the match
+                while not stopped.is_set() and user.get_clock().now().nanoseconds < target_ns:
+                    clock_publisher.publish(Clock(clock=seconds_stamp(target_ns * 1e-9)))
+                    deadline = time.monotonic() + 0.05
+                    while (
+                        user.get_clock().now().nanoseconds < target_ns
+                        and time.monotonic() < deadline
+                    ):
+                        time.sleep(1e-4)
+
+        feeder = threading.Thread(target=feed)
         fired = []
 
         def on_timer() -> None:
@@ -749,9 +758,7 @@ def test_events_executor_keeps_sim_time_timers_regular():
             clock_node.destroy_node()
         assert len(fired) >= 25
         # once per period, none skipped and none doubled: as many firings as periods of
-        # simulated time passed. Single intervals are not checked: each callback reads the clock
-        # when it runs, and after a stall of the loaded VM the timer catches up with back-to-back
-        # callbacks (intervals of 0 after one of 3 periods), which keeps the count right
+        # simulated time passed (each callback reads the clock when it runs: a step or two late)
         periods = (fired[-1] - fired[2]) / 0.02
         assert abs(periods - (len(fired) - 3)) <= 1.0, np.diff(fired[2:])
 

@@ -80,6 +80,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import ParameterDescriptor, ParameterType, SetParametersResult
 from rclpy.clock import Clock, ClockType
@@ -299,6 +300,12 @@ class NodeDefaults:
     status_rate_hz: float
 
 
+def require_keys(parameters: Mapping[str, Any], names: tuple[str, ...], where: str) -> None:
+    """ConfigError naming the keys of ``names`` that ``parameters`` lacks (at ``where``)."""
+    if missing := [name for name in names if name not in parameters]:
+        raise ConfigError(f'{where}: missing key(s) {missing}')
+
+
 def load_node_defaults(path: str | Path | None = None) -> NodeDefaults:
     """Read and check the parameter defaults of the controller nodes.
 
@@ -316,9 +323,7 @@ def load_node_defaults(path: str | Path | None = None) -> NodeDefaults:
     path = Path(path) if path is not None else controller_params_path()
     parameters = load_ros_parameters(path)
     where = f'{path}:ros__parameters'
-    missing = [name for name in (*FAULT_PARAMETERS, 'status_rate_hz') if name not in parameters]
-    if missing:
-        raise ConfigError(f'{where}: missing key(s) {missing}')
+    require_keys(parameters, (*FAULT_PARAMETERS, 'status_rate_hz'), where)
     settings = settings_from_parameters(parameters, where)
     fault = from_mapping(
         FaultSettings, {name: parameters[name] for name in FAULT_PARAMETERS}, where
@@ -653,17 +658,15 @@ class AbsControllerNode(Node):
     def _now_s(self) -> float:
         return self.get_clock().now().nanoseconds * 1e-9
 
-    def _receipt_s(self, stamp_s: float) -> float:
-        """When a sample stamped ``stamp_s`` counts as received, on the watchdog's clock.
+    def _receipt_s(self, stamp: Time) -> float:
+        """When a sample stamped ``stamp`` counts as received, on the watchdog's clock, s.
 
         On the wall clock: now. In simulated time: its stamp, the simulated moment it was sent
         (as ``replay`` times it). The node clock follows ``/clock``, another publisher's topic: its
         subscription may match after the samples' (discovery on a loaded machine), and a clock
         that jumps from 0 to the samples' time would make the received samples look 50 ms old.
         """
-        if not self._sim_time:
-            return self._now_s()
-        return stamp_s if math.isfinite(stamp_s) else -math.inf
+        return stamp_seconds(stamp) if self._sim_time else self._now_s()
 
     def _answer(
         self,
@@ -691,7 +694,7 @@ class AbsControllerNode(Node):
             self._deadline.restart_intervals()
             self._failsafe_step = None
         stamp_s = stamp_seconds(header.stamp)
-        if self._monitor.check_sample(stamp_s, omega_radps, valid, self._receipt_s(stamp_s)):
+        if self._monitor.check_sample(stamp_s, omega_radps, valid, self._receipt_s(header.stamp)):
             self._controller.step(stamp_s, front, rear, true_slip=true_slip)
             if valid:
                 self._last_speed_radps = omega_radps
@@ -895,9 +898,7 @@ class CbmNode(AbsControllerNode):
     def __init__(self, **node_options: Any) -> None:
         defaults = load_ros_parameters()
         names = ('rear_timeout_s', 'rear_wait_s')
-        if missing := [name for name in names if name not in defaults]:
-            where = f'{controller_params_path()}:ros__parameters'
-            raise ConfigError(f'{where}: missing key(s) {missing}')
+        require_keys(defaults, names, f'{controller_params_path()}:ros__parameters')
         rear_specs = [
             ParameterSpec(name, float(defaults[name]), DESCRIPTIONS[name], 0.001, 10.0)
             for name in names
@@ -908,10 +909,9 @@ class CbmNode(AbsControllerNode):
         self._rear_present = False
         # lock-step: the front sample waiting for its rear (header, step, since: monotonic s)
         self._waiting_front: tuple[Header, int, float] | None = None
-        self._waits_for_rear = bool(self.get_parameter('use_sim_time').value)
         # the waiting step the timer found overdue: answered at its next tick
         self._overdue_step: int | None = None
-        if self._waits_for_rear:
+        if self._sim_time:  # lock-step: a front sample may wait for its rear
             self.create_timer(
                 float(self.get_parameter('rear_wait_s').value) / 4.0,
                 self._answer_overdue_front,
@@ -927,9 +927,7 @@ class CbmNode(AbsControllerNode):
     def _on_rear_wheel_speed(self, sample: WheelSpeed) -> None:
         rear = wheel_sample(0.0, valid=False)
         sample_from_message(sample, rear)
-        self._rear_samples.append(
-            (int(sample.step), self._receipt_s(stamp_seconds(sample.header.stamp)), rear)
-        )
+        self._rear_samples.append((int(sample.step), self._receipt_s(sample.header.stamp), rear))
         waiting = self._waiting_front
         if waiting is not None and waiting[1] == int(sample.step):
             self._waiting_front = None
@@ -939,8 +937,7 @@ class CbmNode(AbsControllerNode):
         """Answer the front sample still waiting for its rear, with the newest older rear."""
         header, step, _ = self._waiting_front
         self._waiting_front = None
-        rear = self._rear_for(step, stamp_seconds(header.stamp))
-        self._answer(header, step, self._front_sample, math.nan, rear)
+        self._answer(header, step, self._front_sample, math.nan, self._rear_for(step, header.stamp))
 
     def _answer_overdue_front(self) -> None:
         """Steady-clock timer (lock-step only): the rear of a step did not come in rear_wait_s.
@@ -960,15 +957,15 @@ class CbmNode(AbsControllerNode):
         else:
             self._overdue_step = waiting[1]
 
-    def _rear_for(self, step: int, stamp_s: float) -> np.ndarray | None:
-        """The rear sample paired with front step ``step`` stamped ``stamp_s``, or None.
+    def _rear_for(self, step: int, stamp: Time) -> np.ndarray | None:
+        """The rear sample paired with front step ``step`` stamped ``stamp``, or None.
 
         The newest rear sample with a step at most the front's (in lock-step the rear is
         published before the front of the same step), else the newest; none received within
         ``rear_timeout_s`` before the front (:meth:`_receipt_s`): the rear stream is absent.
         """
         timeout_s = float(self.get_parameter('rear_timeout_s').value)
-        now_s = self._receipt_s(stamp_s)
+        now_s = self._receipt_s(stamp)
         chosen = None
         for rear_step, arrived_s, rear in reversed(self._rear_samples):
             if now_s - arrived_s > timeout_s:
@@ -993,8 +990,8 @@ class CbmNode(AbsControllerNode):
                 return  # a retransmission of the sample that waits for its rear
             self._answer_waiting_front()  # a newer front came first: answer the old one now
         sample_from_message(sample, self._front_sample)
-        rear = self._rear_for(step, stamp_seconds(sample.header.stamp))
-        if self._waits_for_rear and rear is not None and self._rear_samples[-1][0] == step - 1:
+        rear = self._rear_for(step, sample.header.stamp)
+        if self._sim_time and rear is not None and self._rear_samples[-1][0] == step - 1:
             self._waiting_front = (sample.header, step, time.monotonic())
             return
         self._answer(sample.header, step, self._front_sample, math.nan, rear)

@@ -76,6 +76,14 @@ class Peer:
         assert wait_for_match(executor, self.publisher)
         assert spin_until(executor, lambda: command_sub.get_publisher_count() > 0, 10.0)
 
+    def rear_publisher(self):
+        """A publisher of the node's optional ``rear_wheel/speed`` stream, matched."""
+        publisher = self.peer.create_publisher(
+            WheelSpeed, 'rear_wheel/speed', qos_profile_sensor_data
+        )
+        assert wait_for_match(self.executor, publisher)
+        return publisher
+
     def message(self, step, time_s, value, valid=True, stamp=None, **fields):
         """One sample of the peer's type: wheel speed (or true slip) ``value`` at ``time_s``."""
         if self.sample_type is WheelSpeed:
@@ -356,11 +364,9 @@ def test_in_simulated_time_a_clock_that_comes_late_does_not_age_the_samples(cbm_
     jump from 0 to the samples' time must not raise a sensor timeout or drop the rear stream,
     since each sample counts as received at its stamp, as replay has it."""
     peer = cbm_peer(use_sim_time=True, sensor_timeout_s=0.05, rear_timeout_s=0.05)
-    rear_publisher = peer.peer.create_publisher(
-        WheelSpeed, 'rear_wheel/speed', qos_profile_sensor_data
-    )
+    rear_publisher = peer.rear_publisher()
     clock = peer.peer.create_publisher(Clock, '/clock', 10)
-    assert wait_for_match(peer.executor, rear_publisher) and wait_for_match(peer.executor, clock)
+    assert wait_for_match(peer.executor, clock)
     count = 80
     omega = decelerating_trace(count + 1, decel_mps2=5.0)
     for k in range(count):  # 80 ms of samples while the node's clock stays at 0
@@ -382,10 +388,7 @@ def test_in_lock_step_a_front_sample_waits_for_the_rear_sample_of_its_step(cbm_p
     """Two topics may arrive in either order: a front sample that comes before the rear sample
     of its step is answered with that rear sample, as the batch runner pairs them."""
     peer = cbm_peer(use_sim_time=True, rear_wait_s=2.0)
-    rear_publisher = peer.peer.create_publisher(
-        WheelSpeed, 'rear_wheel/speed', qos_profile_sensor_data
-    )
-    assert wait_for_match(peer.executor, rear_publisher)
+    rear_publisher = peer.rear_publisher()
     count = 60
     front_radps = decelerating_trace(count, decel_mps2=40.0)  # the front wheel runs away
     rear_radps = decelerating_trace(count, decel_mps2=8.0)  # the rear rolls with the bike
@@ -425,10 +428,7 @@ def test_in_lock_step_a_stalled_node_still_pairs_a_front_sample_with_its_rear(cb
     In the SingleThreadedExecutor the overdue timer and the rear sample are ready together after
     the stall and the timer runs first; the EventsExecutor (the nodes' own) must pair as well."""
     peer = cbm_peer(use_sim_time=True, rear_wait_s=0.02)
-    rear_publisher = peer.peer.create_publisher(
-        WheelSpeed, 'rear_wheel/speed', qos_profile_sensor_data
-    )
-    assert wait_for_match(peer.executor, rear_publisher)
+    rear_publisher = peer.rear_publisher()
     count = 30
     front_radps = decelerating_trace(count, decel_mps2=40.0)
     rear_radps = decelerating_trace(count, decel_mps2=8.0)

@@ -93,6 +93,31 @@ def test_trace_is_consistent_with_kpis(runner):
     assert np.nanmin(trace['relaxed_slip']) >= episode['min_slip'] - 1e-12
 
 
+def test_kpis_are_the_same_with_and_without_traces(tone_runner):
+    # without traces the plant skips its per-period outputs; the KPIs take F_x and the rear
+    # lift from the state directly, bit for bit as the outputs (the recorded trace) hold them
+    base = tone_runner.model.simulation.default_scenario
+    scenarios = [
+        base.with_changes(surface='dry', initial_speed_kmh=45.0, lever_pressure_bar=100.0),
+        base.with_changes(surface='wet', road_class='B', seed=3, rear_lever_pressure_bar=40.0),
+        base.with_changes(surface='wet', mu_jumps=((2.0, 'ice'),)),
+    ]
+    bike = load_controller_settings().controller_params('cbm')
+    controllers = [dataclasses.replace(bike, kind='none'), bike, bike]
+    recorded = tone_runner.run(scenarios, controllers, record=True)
+    plain = tone_runner.run(scenarios, controllers)
+    np.testing.assert_array_equal(plain.kpis, recorded.kpis)
+    for i in range(len(scenarios)):
+        trace, episode = recorded.trace(i), recorded.episode(i)
+        assert np.nanmax(np.abs(trace['longitudinal_force_n'][1:])) == episode['peak_fx_n']
+    pitched = recorded.episode(0)  # 45 km/h, 100 bar, no ABS: pitches over, the rear highest
+    assert pitched['pitch_over'] and pitched['max_rear_lift_m'] > 0.05
+    wheelbase = tone_runner.model.bike.vehicle.wheelbase_m
+    lift = wheelbase * math.sin(math.radians(pitched['max_pitch_deg']))
+    assert pitched['max_rear_lift_m'] == pytest.approx(lift, rel=1e-12)
+    assert pitched['max_rear_lift_m'] >= np.nanmax(recorded.trace(0)['rear_lift_m'])
+
+
 def test_cut_short_is_extrapolated_and_flagged(runner):
     ice = runner.model.simulation.default_scenario.with_changes(surface='ice')
     none = load_controller_settings(surface='ice').controller_params('none')

@@ -12,9 +12,9 @@ from ebike_abs_controller.config import ConfigError
 from ebike_abs_controller.tyre import (
     SURFACES,
     TyreCoefficients,
+    friction_and_slope,
     friction_coefficient,
     friction_coefficient_array,
-    friction_slope,
     load_tyre_table,
     tyre_for_surface,
 )
@@ -57,7 +57,7 @@ def test_peak_slip_and_force(table, surface):
     assert -1.0 < slip < 0.0 and mu < 0.0  # braking: negative slip and force
     assert slip == pytest.approx(analytic_peak_slip(tyre), abs=1e-4)
     assert mu == pytest.approx(-tyre.D, rel=1e-6)  # sin(-pi/2) D: the peak force is D F_z
-    assert friction_slope(slip, tyre.as_array()) == pytest.approx(0.0, abs=1e-3)
+    assert friction_and_slope(slip, tyre.as_array())[1] == pytest.approx(0.0, abs=1e-3)
 
 
 def test_peak_slips_order_with_grip(table):
@@ -93,7 +93,9 @@ def test_slope_is_the_derivative(table, surface):
         numeric = (
             friction_coefficient(slip + step, tyre) - friction_coefficient(slip - step, tyre)
         ) / (2.0 * step)
-        assert friction_slope(slip, tyre) == pytest.approx(numeric, rel=1e-5, abs=1e-6)
+        value, slope = friction_and_slope(slip, tyre)
+        assert slope == pytest.approx(numeric, rel=1e-5, abs=1e-6)
+        assert value == friction_coefficient(slip, tyre)  # bit for bit: the plant uses either
 
 
 def test_unknown_surface_names_the_value(table):

@@ -87,14 +87,18 @@ def friction_coefficient(slip: float, tyre: np.ndarray) -> float:
 
 
 @njit
-def friction_slope(slip: float, tyre: np.ndarray) -> float:
-    """d(F_x / F_z)/d(slip) of eq. 2.13 (analytic derivative) for one slip value."""
+def friction_and_slope(slip: float, tyre: np.ndarray) -> tuple[float, float]:
+    """F_x / F_z of eq. 2.13 and its analytic slope d(F_x / F_z)/d(slip) for one slip value.
+
+    The two share their arc tangents, so the plant's integrator, which needs both at every step,
+    pays for them once; the value is bit for bit :func:`friction_coefficient`'s.
+    """
     b, c, d, e = tyre[T_B], tyre[T_C], tyre[T_D], tyre[T_E]
     b_slip = b * slip
     inner = b_slip - e * (b_slip - math.atan(b_slip))
     d_inner = b - e * (b - b / (1.0 + b_slip * b_slip))
     phase = c * math.atan(inner)
-    return d * math.cos(phase) * c * d_inner / (1.0 + inner * inner)
+    return d * math.sin(phase), d * math.cos(phase) * c * d_inner / (1.0 + inner * inner)
 
 
 @njit

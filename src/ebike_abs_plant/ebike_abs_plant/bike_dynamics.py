@@ -126,7 +126,7 @@ from ebike_abs_controller.bike_parameters import (
     P_WHEELBASE,
 )
 from ebike_abs_controller.jit import njit
-from ebike_abs_controller.tyre import friction_coefficient, friction_slope
+from ebike_abs_controller.tyre import friction_and_slope, friction_coefficient
 from ebike_abs_plant.hydraulics import caliper_pressure_step
 from ebike_abs_plant.road import height_at
 from ebike_abs_plant.road_surface import segment_index
@@ -209,6 +209,8 @@ def rear_lifted(state_row) -> bool:
 @njit
 def pitched_over(state_row, params) -> bool:
     """The centre of mass has passed over the front contact (the point of no return)."""
+    if state_row[S_PITCH] <= 0.0:
+        return False  # the angle of no return is positive: no arc tangent on the ground
     front_fraction = params[P_STATIC_LOAD] / (params[P_MASS] * params[P_GRAVITY])
     rear_distance = (1.0 - front_fraction) * params[P_WHEELBASE]
     return state_row[S_PITCH] >= math.atan2(rear_distance, params[P_COG_HEIGHT])
@@ -227,8 +229,11 @@ def _pitch_balance(state_row, fx, rear_friction, params):
     rear_distance = (1.0 - params[P_STATIC_LOAD] / weight) * params[P_WHEELBASE]
     theta = state_row[S_PITCH]
     rate = state_row[S_PITCH_RATE]
-    up = rear_distance * math.sin(theta) + height * math.cos(theta)  # c1
-    behind = rear_distance * math.cos(theta) - height * math.sin(theta)  # c2
+    if theta == 0.0:  # on the ground (most of every stop): sin 0 = 0, cos 0 = 1 exactly
+        up, behind = height, rear_distance
+    else:
+        up = rear_distance * math.sin(theta) + height * math.cos(theta)  # c1
+        behind = rear_distance * math.cos(theta) - height * math.sin(theta)  # c2
     if state_row[S_SPEED] <= 0.0:
         # at rest: the front contact holds (static friction), gravity alone acts about it
         if not rear_lifted(state_row):
@@ -292,18 +297,20 @@ def state_derivative(
 
     Returns
     -------
-    (F_x, F_z, load transfer, road height, stiffness, F_xr, rear stiffness) where
-    ``stiffness`` >= 0 is -d(omega_dot)/d(omega) of the stiff wheel terms (brake-torque
+    (F_x, F_z, load transfer, road height, stiffness, brake stiffness, F_xr, rear stiffness)
+    where ``stiffness`` >= 0 is -d(omega_dot)/d(omega) of the stiff wheel terms (brake-torque
     smoothing, axle damping and the tyre-force slope; the tyre term enters the integrator
-    weighted by the relaxation), ``F_xr`` the rear tyre force and ``rear stiffness`` the same
-    for the rear wheel (rear brake-torque smoothing and rear tyre slope; 0 unbraked).
+    weighted by the relaxation), ``brake stiffness`` its part without the tyre, ``F_xr`` the
+    rear tyre force and ``rear stiffness`` the same for the rear wheel (rear brake-torque
+    smoothing and rear tyre slope; 0 unbraked).
     """
     speed = state_row[S_SPEED]
     omega = state_row[S_WHEEL_SPEED]
     relaxed = state_row[S_RELAXED_SLIP]
     pressure = state_row[S_PRESSURE]
     fz, road = _normal_load(state_row, road_profile, road_spacing_m, params)
-    fx = fz * friction_coefficient(relaxed, tyre)
+    mu, mu_slope = friction_and_slope(relaxed, tyre)
+    fx = fz * mu
     torque = params[P_TORQUE_PER_BAR] * pressure
     accel = fx / params[P_MASS] if speed > 0.0 else 0.0
     load_transfer = params[P_COG_HEIGHT] * params[P_MASS] * (-accel) / params[P_WHEELBASE]
@@ -313,7 +320,9 @@ def state_derivative(
     rear_load = 0.0
     rear_relaxed = state_row[S_REAR_RELAXED_SLIP]
     if two_wheel and (speed > 0.0 or rear_lifted(state_row)):
-        rear_friction = friction_coefficient(rear_relaxed, rear_tyre)
+        # a rear tyre that rolls without slip (unbraked, on the ground) has no force: sin 0 = 0
+        if rear_relaxed != 0.0:
+            rear_friction = friction_coefficient(rear_relaxed, rear_tyre)
         accel, load_transfer, pitch_accel, rear_load = _pitch_balance(
             state_row, fx, rear_friction, params
         )
@@ -372,7 +381,7 @@ def state_derivative(
         if rear_lever_bar > 0.0:
             rear_smoothing = math.tanh(rear_omega / params[P_SMOOTHING])
             rear_slope = (
-                max(friction_slope(rear_relaxed, rear_tyre), 0.0)
+                max(friction_and_slope(rear_relaxed, rear_tyre)[1], 0.0)
                 * rear_load
                 * rear_radius
                 * rear_radius
@@ -383,13 +392,16 @@ def state_derivative(
                 + rear_slope
             ) / params[P_REAR_INERTIA]
 
-    tyre_slope = max(friction_slope(relaxed, tyre), 0.0) * fz * radius * radius / slip_speed
+    tyre_slope = max(mu_slope, 0.0) * fz * radius * radius / slip_speed
     stiffness = (
         params[P_AXLE_DAMPING]
         + torque * (1.0 - smoothing * smoothing) / params[P_SMOOTHING]
         + tyre_slope
     ) / inertia
-    return fx, fz, load_transfer, road, stiffness, rear_fx, rear_stiffness
+    brake_stiffness = (
+        params[P_AXLE_DAMPING] + torque * (1.0 - smoothing**2) / params[P_SMOOTHING]
+    ) / inertia
+    return fx, fz, load_transfer, road, stiffness, brake_stiffness, rear_fx, rear_stiffness
 
 
 @njit
@@ -431,7 +443,7 @@ def _substep(
     speed = state_row[S_SPEED]
     omega = state_row[S_WHEEL_SPEED]
     relaxed = state_row[S_RELAXED_SLIP]
-    _, _, _, _, stiffness, rear_fx, rear_stiffness = state_derivative(
+    _, _, _, _, stiffness, brake_stiffness, rear_fx, rear_stiffness = state_derivative(
         state_row,
         lever_bar,
         hold_open,
@@ -447,13 +459,6 @@ def _substep(
     # wheel: linearly implicit Euler; the tyre part of the stiffness acts through the relaxed
     # slip, of which a fraction 1 - exp(-h v / L_rel) follows omega within the step
     relax_fraction = 1.0 - math.exp(-h * max(speed, SPEED_FLOOR_MPS) / p[P_RELAXATION])
-    brake_stiffness = (
-        p[P_AXLE_DAMPING]
-        + p[P_TORQUE_PER_BAR]
-        * state_row[S_PRESSURE]
-        * (1.0 - math.tanh(-omega / p[P_SMOOTHING]) ** 2)
-        / p[P_SMOOTHING]
-    ) / p[P_INERTIA]
     effective = brake_stiffness + (stiffness - brake_stiffness) * relax_fraction
     new_omega = omega + h * derivative[S_WHEEL_SPEED] / (1.0 + h * effective)
     # longitudinal motion; at rest the tyre cannot push the bike backwards
@@ -518,46 +523,72 @@ def _substep(
 
 
 @njit
+def front_tyre_force(state_row, segments, road_profile, road_spacing_m, params) -> float:
+    """F_x = F_z mu(kappa) of the front tyre at the state (eq. 2.12-2.13), as ``O_FX``."""
+    tyre = segments[segment_index(segments, state_row[S_POSITION])].tyre
+    fz, _ = _normal_load(state_row, road_profile, road_spacing_m, params)
+    return fz * friction_coefficient(state_row[S_RELAXED_SLIP], tyre)
+
+
+@njit
+def rear_lift_m(state_row, params) -> float:
+    """Height of the rear contact above the road, ``L sin(theta)`` (``O_REAR_LIFT``)."""
+    return params[P_WHEELBASE] * math.sin(state_row[S_PITCH])
+
+
+@njit
 def update_outputs(i, state, outputs, surfaces, road_profiles, road_spacing_m, params):
     """Derived signals of episode ``i`` (columns ``O_*``) from its current state.
 
     ``surfaces`` is the (N, S) segment table of :mod:`ebike_abs_plant.road_surface`.
     """
-    derivative = np.empty(STATE_COUNT)
-    row = state[i]
-    segment = surfaces[i][segment_index(surfaces[i], row[S_POSITION])]
-    rear_segment = surfaces[i][segment_index(surfaces[i], row[S_POSITION] - params[P_WHEELBASE])]
-    fx, fz, load_transfer, road, _, rear_fx, _ = state_derivative(
+    _fill_outputs(
+        state[i],
+        outputs[i],
+        surfaces[i],
+        road_profiles[i],
+        road_spacing_m,
+        params,
+        np.empty(STATE_COUNT),
+    )
+
+
+@njit
+def _fill_outputs(row, outputs_row, segments, road_profile, road_spacing_m, params, derivative):
+    """:func:`update_outputs` of one episode's rows; ``derivative`` is a scratch (STATE_COUNT,)."""
+    segment = segments[segment_index(segments, row[S_POSITION])]
+    rear_segment = segments[segment_index(segments, row[S_POSITION] - params[P_WHEELBASE])]
+    fx, fz, load_transfer, road, _, _, rear_fx, _ = state_derivative(
         row,
         0.0,
         False,
         False,
         segment.tyre,
-        road_profiles[i],
+        road_profile,
         road_spacing_m,
         params,
         derivative,
         row[S_REAR_PRESSURE],
         rear_segment.tyre,
     )
-    outputs[i, O_KINEMATIC_SLIP] = kinematic_slip(
+    outputs_row[O_KINEMATIC_SLIP] = kinematic_slip(
         row[S_WHEEL_SPEED], row[S_SPEED], params[P_RADIUS]
     )
-    outputs[i, O_FX] = fx
-    outputs[i, O_FZ] = fz
-    outputs[i, O_LOAD_TRANSFER] = load_transfer
-    outputs[i, O_TORQUE] = params[P_TORQUE_PER_BAR] * row[S_PRESSURE]
-    outputs[i, O_ROAD_HEIGHT] = road
-    outputs[i, O_ACCELERATION] = derivative[S_SPEED]
+    outputs_row[O_FX] = fx
+    outputs_row[O_FZ] = fz
+    outputs_row[O_LOAD_TRANSFER] = load_transfer
+    outputs_row[O_TORQUE] = params[P_TORQUE_PER_BAR] * row[S_PRESSURE]
+    outputs_row[O_ROAD_HEIGHT] = road
+    outputs_row[O_ACCELERATION] = derivative[S_SPEED]
     rear_load = params[P_MASS] * params[P_GRAVITY] - params[P_STATIC_LOAD] - load_transfer
-    outputs[i, O_REAR_FZ] = 0.0 if rear_lifted(row) else max(0.0, rear_load)
-    outputs[i, O_PEAK_FRICTION] = segment.peak_friction
-    outputs[i, O_REAR_LIFT] = params[P_WHEELBASE] * math.sin(row[S_PITCH])
-    outputs[i, O_REAR_FX] = rear_fx
-    outputs[i, O_REAR_KINEMATIC_SLIP] = kinematic_slip(
+    outputs_row[O_REAR_FZ] = 0.0 if rear_lifted(row) else max(0.0, rear_load)
+    outputs_row[O_PEAK_FRICTION] = segment.peak_friction
+    outputs_row[O_REAR_LIFT] = rear_lift_m(row, params)
+    outputs_row[O_REAR_FX] = rear_fx
+    outputs_row[O_REAR_KINEMATIC_SLIP] = kinematic_slip(
         row[S_REAR_WHEEL_SPEED], row[S_SPEED], params[P_REAR_RADIUS]
     )
-    outputs[i, O_REAR_TORQUE] = params[P_REAR_TORQUE_PER_BAR] * row[S_REAR_PRESSURE]
+    outputs_row[O_REAR_TORQUE] = params[P_REAR_TORQUE_PER_BAR] * row[S_REAR_PRESSURE]
 
 
 @njit
@@ -575,6 +606,7 @@ def advance_episode(
     period_s,
     substeps,
     rear_lever_bar=0.0,
+    fill_outputs=True,
 ):
     """Advance episode ``i`` over one control period of ``substeps`` equal steps.
 
@@ -582,12 +614,14 @@ def advance_episode(
     are held over the period, as the lock-step graph and the batch runner both do. A bike at
     rest with both wheels down, or pitched over, stays so; one that came to rest with its rear
     wheel in the air goes on pitching about the front contact until the rear lands or it pitches
-    over.
+    over. ``fill_outputs`` False leaves ``outputs[i]`` as it was: a caller that needs only some
+    of them (the batch runner's KPIs: :func:`front_tyre_force`, :func:`rear_lift_m`) saves an
+    evaluation of the right-hand side per period.
     """
     row = state[i]
+    derivative = np.empty(STATE_COUNT)
     if (row[S_SPEED] > 0.0 or rear_lifted(row)) and not pitched_over(row, params):
         h = period_s / substeps
-        derivative = np.empty(STATE_COUNT)
         for _ in range(substeps):
             _substep(
                 row,
@@ -604,7 +638,8 @@ def advance_episode(
             )
             if (row[S_SPEED] <= 0.0 and not rear_lifted(row)) or pitched_over(row, params):
                 break
-    update_outputs(i, state, outputs, surfaces, road_profiles, spacing, params)
+    if fill_outputs:
+        _fill_outputs(row, outputs[i], surfaces[i], road_profiles[i], spacing, params, derivative)
 
 
 @njit

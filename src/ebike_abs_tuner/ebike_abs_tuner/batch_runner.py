@@ -628,11 +628,14 @@ def _run_episode(
             period,
             substeps[i],
             rear_lever,
+            record,  # the KPIs below need only F_x and the rear lift
         )
         end_time = (k + 1) * period
         slip = row[bd.S_RELAXED_SLIP]
         min_slip = min(min_slip, slip)
-        peak_fx = max(peak_fx, abs(outputs[i, bd.O_FX]))
+        peak_fx = max(
+            peak_fx, abs(bd.front_tyre_force(row, surfaces[i], roads[i], spacing, bike_params[i]))
+        )
         if slip < NEAR_LOCK_SLIP:
             near_lock_time += period
         if slip < LOCK_SLIP:
@@ -640,7 +643,7 @@ def _run_episode(
         if row[bd.S_REAR_RELAXED_SLIP] < LOCK_SLIP:
             rear_locked_time += period
         max_pitch = max(max_pitch, row[bd.S_PITCH])
-        max_lift = max(max_lift, outputs[i, bd.O_REAR_LIFT])
+        max_lift = max(max_lift, bd.rear_lift_m(row, bike_params[i]))
         if bd.rear_lifted(row):
             lift_time += period
         locked_for = locked_for + period if slip < LOCK_SLIP else 0.0

@@ -41,6 +41,7 @@ import numpy as np
 
 from ebike_abs_controller.bike_parameters import BikeParams, load_bike_params
 from ebike_abs_controller.controller import (
+    CONTROLLER_PARAMS_DTYPE,
     ControllerParams,
     controller_step,
     initial_controller_state,
@@ -367,7 +368,7 @@ class BatchRunner:
             [model.sensor.as_array(seed=rear_sensor_seed(s.noise_seed)) for s in scenarios]
         )
         rear_present = np.array([s.rear_sensor for s in scenarios], dtype=np.bool_)
-        controller_params = np.stack([c.as_array() for c in controllers])
+        controller_params = _controller_records(controllers)
         max_steps = np.array(
             [
                 int(math.ceil(min(s.max_duration_s, window_s or math.inf) / period - 1e-9))
@@ -421,6 +422,22 @@ class BatchRunner:
             record,
         )
         return BatchResult(kpis, traces if record else None, tuple(scenarios), controller_states)
+
+
+def _controller_records(controllers: Sequence[ControllerParams]) -> np.ndarray:
+    """(N,) CONTROLLER_PARAMS_DTYPE records, each distinct settings object converted once.
+
+    A robust generation pairs each candidate with every scenario; ``np.stack`` of nested
+    structured records spent more time promoting their dtypes than converting them.
+    """
+    records = np.empty(len(controllers), dtype=CONTROLLER_PARAMS_DTYPE)
+    converted: dict[int, np.ndarray] = {}
+    for k, controller in enumerate(controllers):
+        key = id(controller)
+        if key not in converted:
+            converted[key] = controller.as_array()
+        records[k] = converted[key]
+    return records
 
 
 def _pair(scenarios, controllers):

@@ -14,7 +14,8 @@ wet target when the protection is on); ``--lift-off-protection`` runs it with th
 instead. A second table (issue 11) runs dry and wet on the two-wheel model, flat road, 25 km/h 70
 bar and 45 km/h 100 bar, with the protection on (``--set`` applies: e.g. tuned lift-off thresholds)
 and off and ABS off: distance against the pitch-safe supply bound, pitch-over, largest rear lift
-(``--rows lift-off``: this table alone).
+(``--rows lift-off``: this table alone). ``--substeps-factor 2`` runs everything with half the
+plant step of ``config/simulation.yaml``: how much of a row is the integration step.
 
     python bench/acceptance_bike.py                # about 2-4 minutes on 2 cores
 """
@@ -35,6 +36,7 @@ from ebike_abs_tuner.batch_runner import (
     K_PITCH_OVER,
     LOCK_SLIP,
     BatchRunner,
+    PlantModel,
 )
 from ebike_abs_tuner.supply_bound import supply_bound
 
@@ -152,6 +154,13 @@ def main() -> None:
         help='override a controller setting of config/cbm.params.yaml (repeatable)',
     )
     parser.add_argument('--gain-table', default='', help='gain table file (default: installed)')
+    parser.add_argument(
+        '--substeps-factor',
+        type=int,
+        default=1,
+        choices=(1, 2, 4),
+        help="plant integration substeps x this factor on every surface (the step's share)",
+    )
     args = parser.parse_args()
     overrides = {}
     for item in args.set:
@@ -159,7 +168,7 @@ def main() -> None:
         overrides[name] = yaml.safe_load(value)
     if args.gain_table:
         overrides['gain_table_file'] = args.gain_table
-    runner = BatchRunner()
+    runner = BatchRunner(PlantModel.load().with_substeps_factor(args.substeps_factor))
     wanted = [prefix for prefix in args.rows.split(',') if prefix]
     if not wanted or any(prefix != LIFT_OFF_ROWS for prefix in wanted):
         issue9_table(runner, args, overrides, wanted)

@@ -164,6 +164,20 @@ def test_plant_step_refinement_barely_changes_a_closed_loop_stop(runner):
     assert abs(fine - coarse) / fine < 0.01
 
 
+def test_a_model_with_a_substeps_factor_is_the_finer_step_everywhere(runner):
+    # the supply bound and bench/ take the model, not the run's substeps_scale
+    finer = runner.model.with_substeps_factor(2)
+    for surface, steps in runner.model.simulation.substeps_per_period.items():
+        assert finer.simulation.substeps(surface) == 2 * steps
+    snow = runner.model.simulation.default_scenario.with_changes(surface='snow')
+    controller = cbm('snow', 30.0, 0.05)
+    scaled = runner.run([snow], [controller], substeps_scale=2).kpis
+    np.testing.assert_array_equal(BatchRunner(finer).run([snow], [controller]).kpis, scaled)
+    for bad in (0, 1.5):
+        with pytest.raises(ValueError, match=f'got {bad}'):
+            runner.model.with_substeps_factor(bad)
+
+
 def test_rear_sensor_measures_the_rear_wheel(tone_runner):
     assert tone_runner.model.sensor.mode == 'tone_wheel' and tone_runner.model.sensor.edge_jitter_s
     # snow: the two-wheel model's rear wheel stays on the ground and rolls with the bike

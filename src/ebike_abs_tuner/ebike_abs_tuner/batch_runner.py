@@ -164,6 +164,17 @@ class PlantModel:
         )
         return dataclasses.replace(model, simulation=simulation)
 
+    def with_substeps_factor(self, factor: int) -> PlantModel:
+        """The same model with ``factor`` times every surface's integration substeps.
+
+        For checks of how much a result owes to the plant step (``bench/``); ``factor`` >= 1.
+        """
+        if not isinstance(factor, int) or factor < 1:
+            raise ValueError(f'substeps factor must be a whole number >= 1, got {factor!r}')
+        steps = {name: n * factor for name, n in self.simulation.substeps_per_period.items()}
+        simulation = dataclasses.replace(self.simulation, substeps_per_period=steps)
+        return dataclasses.replace(self, simulation=simulation)
+
     def road_profile(self, scenario: Scenario) -> np.ndarray:
         """Road heights (M,) of ``scenario`` (its class and seed)."""
         return generate_profile(

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 
-import numpy as np
 import yaml
 
 from ebike_abs_controller.controller import load_controller_settings
@@ -96,30 +95,24 @@ def _rows():
     return rows
 
 
-def evaluate(runner, roads, surface, jumps, rear, bike, off, model):
-    """Distances and lock shares of the bike controller and ABS off on ``roads``."""
+def road_scenarios(runner: BatchRunner, surface: str, roads, **changes) -> list:
+    """The default scenario on ``surface`` and each (class, seed) of ``roads``, with ``changes``."""
     base = runner.model.simulation.default_scenario
-    scenarios = [
-        base.with_changes(
-            surface=surface,
-            road_class=road,
-            seed=seed,
-            mu_jumps=jumps,
-            rear_sensor=rear,
-            model=model,
-        )
+    return [
+        base.with_changes(surface=surface, road_class=road, seed=seed, **changes)
         for road, seed in roads
     ]
+
+
+def evaluate(runner, roads, surface, jumps, rear, bike, off, model):
+    """Distances and lock shares of the bike controller and ABS off on ``roads``."""
+    scenarios = road_scenarios(
+        runner, surface, roads, mu_jumps=jumps, rear_sensor=rear, model=model
+    )
     on = runner.run(scenarios, [bike], record=True)
     ref = runner.run(scenarios, [off])
     bound = supply_bound(runner, scenarios)
-    period = runner.model.simulation.control_period_s
-    locked = np.array(
-        [
-            np.count_nonzero(on.trace(i)['relaxed_slip'] < LOCK_SLIP) * period
-            for i in range(len(roads))
-        ]
-    )
+    locked = on.sampled_time_below_slip_s(LOCK_SLIP, runner.model.simulation.control_period_s)
     stop_time = on.kpis[:, K_END_TIME_S]
     ratio = on.braking_distance_m / ref.braking_distance_m
     flat = [i for i, (road, _) in enumerate(roads) if road == 'flat']
@@ -135,6 +128,35 @@ def evaluate(runner, roads, surface, jumps, rear, bike, off, model):
     }
 
 
+def add_model_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--set NAME=VALUE`` (controller settings) and ``--substeps-factor`` (the plant step)."""
+    parser.add_argument(
+        '--set',
+        action='append',
+        default=[],
+        metavar='NAME=VALUE',
+        help='override a controller setting of config/cbm.params.yaml (repeatable)',
+    )
+    parser.add_argument(
+        '--substeps-factor',
+        type=int,
+        default=1,
+        choices=(1, 2, 4),
+        help="plant integration substeps x this factor on every surface (the step's share)",
+    )
+
+
+def parse_overrides(parser: argparse.ArgumentParser, items: list[str]) -> dict[str, object]:
+    """``NAME=VALUE`` strings as controller-setting overrides (VALUE read as YAML)."""
+    overrides = {}
+    for item in items:
+        name, sep, value = item.partition('=')
+        if not sep or not name:
+            parser.error(f'--set {item!r}: expected NAME=VALUE')
+        overrides[name] = yaml.safe_load(value)
+    return overrides
+
+
 def main() -> None:
     """Print the table."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -146,26 +168,10 @@ def main() -> None:
         default='',
         help=f"comma-separated row-name prefixes to run ({LIFT_OFF_ROWS}: issue 11's table)",
     )
-    parser.add_argument(
-        '--set',
-        action='append',
-        default=[],
-        metavar='NAME=VALUE',
-        help='override a controller setting of config/cbm.params.yaml (repeatable)',
-    )
     parser.add_argument('--gain-table', default='', help='gain table file (default: installed)')
-    parser.add_argument(
-        '--substeps-factor',
-        type=int,
-        default=1,
-        choices=(1, 2, 4),
-        help="plant integration substeps x this factor on every surface (the step's share)",
-    )
+    add_model_arguments(parser)
     args = parser.parse_args()
-    overrides = {}
-    for item in args.set:
-        name, _, value = item.partition('=')
-        overrides[name] = yaml.safe_load(value)
+    overrides = parse_overrides(parser, args.set)
     if args.gain_table:
         overrides['gain_table_file'] = args.gain_table
     runner = BatchRunner(PlantModel.load().with_substeps_factor(args.substeps_factor))

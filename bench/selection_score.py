@@ -26,9 +26,12 @@ from __future__ import annotations
 
 import argparse
 
-import numpy as np
-import yaml
-
+from acceptance_bike import (
+    add_model_arguments,
+    held_out_roads,
+    parse_overrides,
+    road_scenarios,
+)  # bench/, beside this script
 from ebike_abs_controller.config import ConfigError
 from ebike_abs_controller.controller import load_controller_settings
 from ebike_abs_tuner.batch_runner import K_END_TIME_S, LOCK_SLIP, BatchRunner, PlantModel
@@ -37,7 +40,7 @@ from ebike_abs_tuner.supply_bound import supply_bound
 SURFACES = ('dry', 'wet', 'snow', 'ice')
 ROADS = {
     'train': (('flat', 0),) + tuple((c, seed) for c in 'AB' for seed in range(6)),
-    'held-out': tuple((c, seed) for c in 'AB' for seed in range(100, 105)),
+    'held-out': held_out_roads(list(range(100, 105))),
 }
 DEEP_SLIP = {'dry': -0.5, 'wet': -0.5, 'snow': LOCK_SLIP, 'ice': LOCK_SLIP}
 DEEP_SLIP_WEIGHT = 0.5
@@ -54,26 +57,15 @@ def surface_score(
     Each road runs with ``sensor_seeds`` edge-noise seeds: its own (as every other table), then
     ``seed + SENSOR_SEED_STRIDE k``.
     """
-    base = runner.model.simulation.default_scenario
     scenarios = [
-        base.with_changes(
-            surface=surface,
-            road_class=road,
-            seed=seed,
-            model='two_wheel',
-            sensor_seed=seed + SENSOR_SEED_STRIDE * k if k else -1,
-        )
-        for road, seed in roads
+        scenario.with_changes(sensor_seed=scenario.seed + SENSOR_SEED_STRIDE * k if k else -1)
+        for scenario in road_scenarios(runner, surface, roads, model='two_wheel')
         for k in range(sensor_seeds)
     ]
     bound_m = supply_bound(runner, scenarios).braking_distance_m
     result = runner.run(scenarios, [controller], record=True)
-    period_s = runner.model.simulation.control_period_s
-    deep_s = np.array(
-        [
-            np.count_nonzero(result.trace(i)['relaxed_slip'] < DEEP_SLIP[surface]) * period_s
-            for i in range(len(scenarios))
-        ]
+    deep_s = result.sampled_time_below_slip_s(
+        DEEP_SLIP[surface], runner.model.simulation.control_period_s
     )
     epsilon = result.braking_distance_m / bound_m
     deep_share = deep_s / result.kpis[:, K_END_TIME_S]
@@ -87,33 +79,16 @@ def surface_score(
     }
 
 
-def parse_overrides(items: list[str]) -> dict[str, object]:
-    """``NAME=VALUE`` strings as controller-setting overrides (VALUE read as YAML)."""
-    overrides = {}
-    for item in items:
-        name, sep, value = item.partition('=')
-        if not sep or not name:
-            raise ConfigError(f'--set {item!r}: expected NAME=VALUE')
-        overrides[name] = yaml.safe_load(value)
-    return overrides
-
-
 def main() -> int:
     """Print the per-surface rows and the score."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument('--roads', choices=tuple(ROADS), default='train')
-    parser.add_argument(
-        '--set',
-        action='append',
-        default=[],
-        metavar='NAME=VALUE',
-        help='override a controller setting of config/cbm.params.yaml (repeatable)',
-    )
-    parser.add_argument('--substeps-factor', type=int, default=1, choices=(1, 2, 4))
+    add_model_arguments(parser)
     parser.add_argument('--sensor-seeds', type=int, default=1, choices=range(1, 11), metavar='N')
     args = parser.parse_args()
+    overrides = parse_overrides(parser, args.set)
     try:
-        settings = load_controller_settings(**parse_overrides(args.set))
+        settings = load_controller_settings(**overrides)
         controller = settings.controller_params('cbm')
     except ConfigError as error:
         parser.exit(2, f'selection_score: {error}\n')
@@ -122,7 +97,7 @@ def main() -> int:
     print(
         f'{args.roads} roads ({len(roads)} per surface, {args.sensor_seeds} sensor seeds each), '
         f'two-wheel, protection on, substeps x {args.substeps_factor}, '
-        f'overrides {parse_overrides(args.set) or "none"}'
+        f'overrides {overrides or "none"}'
     )
     print('| surface | eps mean | eps worst | deep share mean | deep share worst | mean [m] |')
     print('|:--|--:|--:|--:|--:|--:|')

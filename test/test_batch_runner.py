@@ -66,6 +66,24 @@ def test_abs_off_wet_locks_and_thesis_gains_do_not_prevent_it(runner):
     assert tuned['braking_distance_m'] < off['braking_distance_m']
 
 
+def test_time_below_a_slip_counted_on_the_trace_matches_the_kpis(runner):
+    # the acceptance tables count the recorded instants t_k, the KPIs the states after each
+    # period: the two differ by at most the first and the last period below the threshold
+    wet = runner.model.simulation.default_scenario.with_changes(surface='wet')
+    controllers = [load_controller_settings(surface='wet').controller_params('none')]
+    controllers.append(cbm('wet', 14.0, 0.02))
+    result = runner.run([wet, wet], controllers, record=True)
+    period = runner.model.simulation.control_period_s
+    locked = result.sampled_time_below_slip_s(-0.9, period)
+    near = result.sampled_time_below_slip_s(-0.5, period)
+    episodes = [result.episode(i) for i in range(2)]
+    assert locked[0] > 0.3  # ABS off locks
+    np.testing.assert_allclose(locked, [e['locked_time_s'] for e in episodes], atol=2 * period)
+    np.testing.assert_allclose(near, [e['near_lock_time_s'] for e in episodes], atol=2 * period)
+    with pytest.raises(ValueError, match='record=True'):
+        runner.run([wet], controllers[:1]).sampled_time_below_slip_s(-0.9, period)
+
+
 def test_window_ends_episode_at_window_or_stop(runner):
     default = runner.model.simulation.default_scenario
     none = load_controller_settings(surface='wet').controller_params('none')

@@ -243,6 +243,20 @@ class BatchResult:
             'rear_locked_time_s': float(row[K_REAR_LOCKED_TIME_S]),
         }
 
+    def sampled_time_below_slip_s(self, slip: float, period_s: float) -> np.ndarray:
+        """Time (N,) each recorded episode spent with its relaxed slip below ``slip``.
+
+        Counted at the recorded instants (every ``period_s``), as the acceptance tables count
+        it; the ``near_lock_time_s`` and ``locked_time_s`` KPIs count the states after each
+        period instead.
+        """
+        return np.array(
+            [
+                np.count_nonzero(self.trace(i)['relaxed_slip'] < slip) * period_s
+                for i in range(self.kpis.shape[0])
+            ]
+        )
+
     def trace(self, i: int) -> dict[str, np.ndarray]:
         """Trace of episode ``i``: channel name to array (T_i,), up to the episode's end."""
         if self.traces is None:

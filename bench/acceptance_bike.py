@@ -17,7 +17,7 @@ and off and ABS off: distance against the pitch-safe supply bound, pitch-over, l
 (``--rows lift-off``: this table alone). ``--substeps-factor 2`` runs everything with half the
 plant step of ``config/simulation.yaml``: how much of a row is the integration step.
 
-    python bench/acceptance_bike.py                # about 2-4 minutes on 2 cores
+    python bench/acceptance_bike.py                # about 40 s on 2 idle cores
 """
 
 from __future__ import annotations

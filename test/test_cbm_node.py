@@ -658,6 +658,8 @@ def test_an_edited_params_file_changes_the_declared_defaults(ros_context, config
         'sensor_timeout_s': 0.125,
         'fault_recovery_samples': 7,
         'status_rate_hz': 20.0,
+        'rear_wait_s': 0.35,  # the rear-stream and deadline settings come from the same file
+        'deadline_window_samples': 500,
     }
     parameters.update(edits)
     config_copy.write_text(yaml.safe_dump(data))

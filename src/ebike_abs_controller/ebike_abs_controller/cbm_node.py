@@ -292,12 +292,15 @@ class NodeDefaults:
         Its ``sensor_timeout_s`` and ``fault_recovery_samples``.
     status_rate_hz : float
         Its ``status_rate_hz``.
+    parameters : mapping
+        Its whole ``ros__parameters`` as written (the nodes' other start-up defaults).
     """
 
     path: Path
     settings: ControllerSettings
     fault: FaultSettings
     status_rate_hz: float
+    parameters: Mapping[str, Any]
 
 
 def require_keys(parameters: Mapping[str, Any], names: tuple[str, ...], where: str) -> None:
@@ -338,7 +341,7 @@ def load_node_defaults(path: str | Path | None = None) -> NodeDefaults:
             f'{where}.status_rate_hz: {rate_hz!r} is not a number within '
             f'[{STATUS_RATE_MIN_HZ}, {STATUS_RATE_MAX_HZ}] Hz'
         )
-    return NodeDefaults(path, settings, fault, float(rate_hz))
+    return NodeDefaults(path, settings, fault, float(rate_hz), parameters)
 
 
 def _bounds(cls: type, field_name: str) -> tuple[float | None, float | None]:
@@ -366,6 +369,9 @@ class AbsControllerNode(Node):
         Fields of :class:`ControllerSettings` declared as parameters.
     extra_specs : list of ParameterSpec
         Further scalar parameters of the subclass.
+    defaults : NodeDefaults, optional
+        The parameters file as read (default: :func:`load_node_defaults` of the installed one);
+        a subclass that needs the file for its own specs reads it once and passes it on.
     **node_options
         Passed to :class:`rclpy.node.Node` (``context``, ``namespace``, ``parameter_overrides``...).
 
@@ -380,10 +386,11 @@ class AbsControllerNode(Node):
         node_name: str,
         settings: tuple[str, ...],
         extra_specs: list[ParameterSpec],
+        defaults: NodeDefaults | None = None,
         **node_options: Any,
     ) -> None:
         super().__init__(node_name, **node_options)
-        self._defaults = load_node_defaults()
+        self._defaults = defaults if defaults is not None else load_node_defaults()
         self._settings_names = settings
         self._extra_names = tuple(spec.name for spec in extra_specs)
         self._specs = {spec.name: spec for spec in self._scalar_specs(settings) + extra_specs}
@@ -589,7 +596,7 @@ class AbsControllerNode(Node):
 
     def _declare_start_up_settings(self) -> tuple[DeadlineSettings, HotPathSettings]:
         """Declare the read-only deadline and hot-path parameters (defaults: params file)."""
-        file_values = load_ros_parameters(self._defaults.path)
+        file_values = self._defaults.parameters
         where = f'{self._defaults.path}:ros__parameters'
         built = []
         for cls in START_UP_SETTINGS:
@@ -896,14 +903,14 @@ class CbmNode(AbsControllerNode):
     """
 
     def __init__(self, **node_options: Any) -> None:
-        defaults = load_ros_parameters()
+        defaults = load_node_defaults()
         names = ('rear_timeout_s', 'rear_wait_s')
-        require_keys(defaults, names, f'{controller_params_path()}:ros__parameters')
+        require_keys(defaults.parameters, names, f'{defaults.path}:ros__parameters')
         rear_specs = [
-            ParameterSpec(name, float(defaults[name]), DESCRIPTIONS[name], 0.001, 10.0)
+            ParameterSpec(name, float(defaults.parameters[name]), DESCRIPTIONS[name], 0.001, 10.0)
             for name in names
         ]
-        super().__init__(NODE_NAME, CBM_SETTINGS, rear_specs, **node_options)
+        super().__init__(NODE_NAME, CBM_SETTINGS, rear_specs, defaults, **node_options)
         # the newest rear samples: (step, receipt time (_receipt_s), (1,) sample array)
         self._rear_samples: deque[tuple[int, float, np.ndarray]] = deque(maxlen=REAR_BUFFER)
         self._rear_present = False

@@ -393,14 +393,11 @@ def state_derivative(
             ) / params[P_REAR_INERTIA]
 
     tyre_slope = max(mu_slope, 0.0) * fz * radius * radius / slip_speed
-    stiffness = (
-        params[P_AXLE_DAMPING]
-        + torque * (1.0 - smoothing * smoothing) / params[P_SMOOTHING]
-        + tyre_slope
-    ) / inertia
-    brake_stiffness = (
-        params[P_AXLE_DAMPING] + torque * (1.0 - smoothing**2) / params[P_SMOOTHING]
-    ) / inertia
+    brake_terms = (
+        params[P_AXLE_DAMPING] + torque * (1.0 - smoothing * smoothing) / params[P_SMOOTHING]
+    )
+    stiffness = (brake_terms + tyre_slope) / inertia
+    brake_stiffness = brake_terms / inertia
     return fx, fz, load_transfer, road, stiffness, brake_stiffness, rear_fx, rear_stiffness
 
 

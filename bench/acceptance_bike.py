@@ -26,6 +26,7 @@ import argparse
 
 import yaml
 
+from ebike_abs_controller.config import ConfigError
 from ebike_abs_controller.controller import load_controller_settings
 from ebike_abs_tuner.batch_runner import (
     K_DISTANCE_M,
@@ -174,6 +175,14 @@ def main() -> None:
     overrides = parse_overrides(parser, args.set)
     if args.gain_table:
         overrides['gain_table_file'] = args.gain_table
+    try:
+        [int(seed) for seed in args.held_out_seeds.split(',')]
+    except ValueError:
+        parser.error(f'--held-out-seeds {args.held_out_seeds!r}: expected whole numbers, e.g. 1,2')
+    try:
+        load_controller_settings(**overrides).controller_params('cbm')  # a bad --set or table
+    except ConfigError as error:
+        parser.exit(2, f'acceptance_bike: {error}\n')
     runner = BatchRunner(PlantModel.load().with_substeps_factor(args.substeps_factor))
     wanted = [prefix for prefix in args.rows.split(',') if prefix]
     if not wanted or any(prefix != LIFT_OFF_ROWS for prefix in wanted):

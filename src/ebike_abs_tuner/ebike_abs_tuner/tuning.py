@@ -392,10 +392,8 @@ def with_gains(
     or to the same-named field of ``base`` or of one of its nested settings; whole-number fields
     are rounded. Raises ConfigError for a name with no such field.
     """
-    result = base
-    for name, value in gains.items():
-        result = _replaced(result, _gene_path(base, name, params).split('.'), value)
-    return result
+    changes = [(_gene_path(base, name, params).split('.'), value) for name, value in gains.items()]
+    return _replaced(base, changes)
 
 
 def _gene_path(base: ControllerParams, name: str, params: Mapping[str, str] | None) -> str:
@@ -418,15 +416,27 @@ def _field_path(params: object, name: str) -> str:
     )
 
 
-def _replaced(params: object, path: list[str], value: float) -> object:
-    """``params`` with the field at ``path`` set to ``value`` (rounded for whole numbers)."""
-    head = path[0]
-    current = getattr(params, head)
-    if len(path) > 1:
-        return dataclasses.replace(params, **{head: _replaced(current, path[1:], value)})
-    if isinstance(current, int) and not isinstance(current, bool):
-        value = int(round(value))
-    return dataclasses.replace(params, **{head: value})
+def _replaced(params: object, changes: list[tuple[list[str], float]]) -> object:
+    """``params`` with the field at each path of ``changes`` set to its value.
+
+    Whole-number fields are rounded. One ``dataclasses.replace`` per changed dataclass (each
+    checks its ranges again, and a GA generation writes the genes of every candidate), so the
+    ranges are checked on the settings as a whole, not on a half-changed intermediate.
+    """
+    nested: dict[str, list[tuple[list[str], float]]] = {}
+    values: dict[str, object] = {}
+    for path, value in changes:
+        head = path[0]
+        if len(path) > 1:
+            nested.setdefault(head, []).append((path[1:], value))
+            continue
+        current = getattr(params, head)
+        if isinstance(current, int) and not isinstance(current, bool):
+            value = int(round(value))
+        values[head] = value
+    for head, inner in nested.items():
+        values[head] = _replaced(getattr(params, head), inner)
+    return dataclasses.replace(params, **values)
 
 
 class ScenarioScorer:

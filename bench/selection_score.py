@@ -26,6 +26,8 @@ from __future__ import annotations
 
 import argparse
 
+import numpy as np
+
 from acceptance_bike import (
     add_model_arguments,
     held_out_roads,
@@ -57,12 +59,14 @@ def surface_score(
     Each road runs with ``sensor_seeds`` edge-noise seeds: its own (as every other table), then
     ``seed + SENSOR_SEED_STRIDE k``.
     """
+    on_roads = road_scenarios(runner, surface, roads, model='two_wheel')
     scenarios = [
         scenario.with_changes(sensor_seed=scenario.seed + SENSOR_SEED_STRIDE * k if k else -1)
-        for scenario in road_scenarios(runner, surface, roads, model='two_wheel')
+        for scenario in on_roads
         for k in range(sensor_seeds)
     ]
-    bound_m = supply_bound(runner, scenarios).braking_distance_m
+    # the bound is the plant's alone (no sensor): once per road, beside each of its seeds
+    bound_m = np.repeat(supply_bound(runner, on_roads).braking_distance_m, sensor_seeds)
     result = runner.run(scenarios, [controller], record=True)
     deep_s = result.sampled_time_below_slip_s(
         DEEP_SLIP[surface], runner.model.simulation.control_period_s

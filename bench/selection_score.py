@@ -13,6 +13,11 @@ is better; 4 would be the supply bound everywhere without deep slip).
     python bench/selection_score.py --roads held-out --set slip_safety_net_recover_factor=0.8
     python bench/selection_score.py --substeps-factor 2      # half the plant step
     python bench/selection_score.py --sensor-seeds 3         # each road with 3 sensor seeds
+    python bench/selection_score.py --front-only             # no rear sensor (single wheel)
+
+``--front-only`` scores the bike without a rear wheel-speed sensor, as issue 9's front-only rows
+do: the single-wheel model, because without the rear sensor there is no lift-off protection and
+a two-wheel dry stop pitches over (its distance would be the pitch-over's, not a stop's).
 
 Training roads: the flat road and classes A and B seeds 0-5; held out: classes A and B seeds
 100-104 (those of ``bench/acceptance_bike.py``). A closed-loop stop on one road moves by 1-3 %
@@ -52,14 +57,22 @@ SENSOR_SEED_STRIDE = 100000  # above every road seed the project draws (< 20000)
 
 
 def surface_score(
-    runner: BatchRunner, surface: str, roads, controller, sensor_seeds: int = 1
+    runner: BatchRunner,
+    surface: str,
+    roads,
+    controller,
+    sensor_seeds: int = 1,
+    front_only: bool = False,
 ) -> dict[str, float]:
     """Epsilon and deep-slip shares of ``controller`` on ``roads`` of ``surface``.
 
     Each road runs with ``sensor_seeds`` edge-noise seeds: its own (as every other table), then
-    ``seed + SENSOR_SEED_STRIDE k``.
+    ``seed + SENSOR_SEED_STRIDE k``. ``front_only``: no rear sensor, single-wheel model.
     """
-    on_roads = road_scenarios(runner, surface, roads, model='two_wheel')
+    if front_only:
+        on_roads = road_scenarios(runner, surface, roads, model='single_wheel', rear_sensor=False)
+    else:
+        on_roads = road_scenarios(runner, surface, roads, model='two_wheel')
     scenarios = [
         scenario.with_changes(sensor_seed=scenario.seed + SENSOR_SEED_STRIDE * k if k else -1)
         for scenario in on_roads
@@ -89,6 +102,9 @@ def main() -> int:
     parser.add_argument('--roads', choices=tuple(ROADS), default='train')
     add_model_arguments(parser)
     parser.add_argument('--sensor-seeds', type=int, default=1, choices=range(1, 11), metavar='N')
+    parser.add_argument(
+        '--front-only', action='store_true', help='no rear sensor (single-wheel model)'
+    )
     args = parser.parse_args()
     overrides = parse_overrides(parser, args.set)
     try:
@@ -100,14 +116,15 @@ def main() -> int:
     roads = ROADS[args.roads]
     print(
         f'{args.roads} roads ({len(roads)} per surface, {args.sensor_seeds} sensor seeds each), '
-        f'two-wheel, protection on, substeps x {args.substeps_factor}, '
+        f'{"front-only, single-wheel" if args.front_only else "two-wheel, protection on"}, '
+        f'substeps x {args.substeps_factor}, '
         f'overrides {overrides or "none"}'
     )
     print('| surface | eps mean | eps worst | deep share mean | deep share worst | mean [m] |')
     print('|:--|--:|--:|--:|--:|--:|')
     total = 0.0
     for surface in SURFACES:
-        row = surface_score(runner, surface, roads, controller, args.sensor_seeds)
+        row = surface_score(runner, surface, roads, controller, args.sensor_seeds, args.front_only)
         total += row['score']
         print(
             f'| {surface} | {row["epsilon_mean"]:.4f} | {row["epsilon_worst"]:.4f} | '

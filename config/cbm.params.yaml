@@ -53,6 +53,16 @@
     # reference speed: the rear wheel; without it the bound of reference_decel_mps2 above
     decel_filter_s: 0.01              # low-pass of the bike deceleration
     grip_fraction: 0.95               # front-only: the front wheel grips above this x v_ref
+    # front-only sync points: a spin-up (rim acceleration above spin_up) that ends (at or below
+    # end_mps2 and end_fraction x its peak) is a sync point, the wheel at the bike's speed; two at
+    # least min_interval_s apart give the bike deceleration, and v_ref then falls at it + margin
+    # instead of reference_decel_mps2
+    sync_spin_up_mps2: 5.0
+    sync_end_mps2: 0.0
+    sync_end_fraction: 0.5
+    sync_min_interval_s: 0.05
+    sync_settle_s: 0.25               # released this long without a spin-up: a sync point too
+    sync_decel_margin_mps2: 0.5
     # friction estimate mu = a / (g lambda + a h_G / L) (table 2.3); schedules the gains
     friction_initial: 0.82            # before the first release (the wet entry)
     friction_min: 0.05
@@ -80,6 +90,15 @@
     # factor = hold factor: off)
     slip_hold_low_speed_mps: 5.0
     slip_hold_low_speed_factor: 0.3
+    # front-only safety net (no rear reference): slip estimate (front-only v_ref) beyond factor x
+    # the peak slip for slip_safety_net_time_s -> RELEASE until the next sync point (at least
+    # slip_safety_net_min_release_s), at most max_release_s. The sync-point settings above and
+    # these: chosen on training roads (`python bench/selection_score.py --front-only`; README
+    # "Running cbm on a bike")
+    front_only_safety_net: true
+    front_only_safety_net_factor: 2.0
+    front_only_safety_net_max_release_s: 0.3
+    front_only_safety_net_hold_factor: 0.2   # beyond this x the peak slip APPLY becomes HOLD (0: off)
     # lift-off protection (issue 11; rear reference only): bike deceleration against the pitch
     # limit g (1 - lambda) L / h_G = 7.35 m/s^2: HOLD at hold_fraction of it, RELEASE at
     # release_fraction; a rear wheel decelerating rear_drop_mps2 less than the bike near the

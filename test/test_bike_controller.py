@@ -356,6 +356,7 @@ def supervisor_run(slips, decels, rear_accels, speeds=None, **overrides):
                 record,
                 False,
                 speed,
+                0,
             )
         )
     return out

@@ -283,12 +283,12 @@ def test_the_plant_node_declares_the_rear_lever(ros_context):
 
 def reference_after(front_mps, front_accel_mps2, rear_ok, rear_mps, rear_accel_mps2):
     """The reference record after 20 samples of constant wheel estimates."""
-    params = load_controller_settings().controller_params('cbm').bike.reference.record()
+    params = load_controller_settings().controller_params('cbm').bike.reference.record()[()]
     ref = np.zeros(1, dtype=REFERENCE_STATE_DTYPE)
     for k in range(20):
         update_reference(
             ref[0], k * 0.001, front_mps, front_accel_mps2, rear_ok, rear_mps, rear_accel_mps2,
-            params,
+            False, params,
         )  # fmt: skip
     return ref[0]
 
@@ -324,6 +324,8 @@ def lift_off_commands(decel_mps2, rear_ok, rear_departed):
             -decel_mps2,
             params,
             rear_departed,
+            np.inf,
+            0,
         )  # fmt: skip
         for k in range(10)
     ][-1]

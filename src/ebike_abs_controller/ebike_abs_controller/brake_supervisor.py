@@ -1,8 +1,8 @@
 """Slip safety net and rear-wheel lift-off protection: the last word on the valve command.
 
 The CBM (:mod:`~ebike_abs_controller.cbm`) acts on the front wheel's acceleration alone. Two
-situations it cannot see are watched here, each needing the rear wheel's reference (they are off
-while the reference comes from the front-only bound):
+situations it cannot see are watched here, each needing the rear wheel's reference (without it
+only the front-only safety net below acts):
 
 **Slip safety net.** On snow and ice the wheel can slide into lock at a deceleration below ``k1``,
 so no P boundary ever fires, and once locked its acceleration is 0 (round 1's README). With the
@@ -16,6 +16,17 @@ deceleration grows too slowly for a P boundary (snow and ice: a flat, wide force
 release while the slip is still within ``release_gate_factor`` times the peak slip (the tyre on the
 stable side of its peak: a road bump or sensor noise moved the wheel, not a run-away) becomes HOLD
 (mixed slip-deceleration logic).
+
+**Front-only safety net.** Without the rear reference the slip estimate comes from the
+front-only reference, which re-anchors at the sync points of the front wheel's spin-ups
+(:mod:`~ebike_abs_controller.reference_speed`). A slip estimate beyond ``front_net_slip_factor``
+times the peak slip for ``net_time_s`` releases (cause ``SLIP_SAFETY_NET``) until the wheel has
+spun up to the next sync point (the reference then measures the bike again) and at least
+``net_min_release_s`` has passed, or for at most ``front_net_max_release_s``. Ending the release
+at the slip recovery instead, as with the rear reference, re-applies before the wheel is back at
+the bike's speed: on ice each cycle then starts deeper (measured: slips -0.07, -0.14, -0.19,
+-0.24 at re-apply) until the wheel locks, and a locked wheel fires no P boundary. The slip hold,
+the release gate and the lift-off protection stay with the rear reference.
 
 **Low-speed slip hold.** Below ``low_speed_mps`` of reference speed the slip hold acts at
 ``low_speed_hold_factor`` x the peak slip instead of ``net_hold_factor``: a margin below the
@@ -93,6 +104,7 @@ SUPERVISOR_STATE_DTYPE = np.dtype(
         ('slip_hold', np.bool_),  # the pressure is held at the tyre's peak slip now
         ('limit_seen', np.bool_),  # the tyre, not the supply, limited the pressure in this stop
         ('decel_peak_mps2', np.float64),  # recent peak of the bike deceleration (decaying)
+        ('net_sync_count', np.int64),  # front-only: the reference's sync points at the release
         ('time_s', np.float64),
     ]
 )
@@ -106,6 +118,10 @@ SUPERVISOR_PARAMS_DTYPE = np.dtype(
         ('net_hold_factor', np.float64),
         ('release_gate_factor', np.float64),
         ('net_min_release_s', np.float64),
+        ('front_net_enabled', np.bool_),
+        ('front_net_slip_factor', np.float64),
+        ('front_net_max_release_s', np.float64),
+        ('front_net_hold_factor', np.float64),
         ('low_speed_mps', np.float64),
         ('low_speed_hold_factor', np.float64),
         ('lift_enabled', np.bool_),
@@ -129,6 +145,10 @@ class SupervisorParams:
     net_hold_factor: float = bounded(0.0, 10.0)
     release_gate_factor: float = bounded(0.0, 10.0)
     net_min_release_s: float = bounded(0.0, 1.0)
+    front_net_enabled: bool
+    front_net_slip_factor: float = bounded(0.0, 10.0)
+    front_net_max_release_s: float = bounded(0.0, 10.0)
+    front_net_hold_factor: float = bounded(0.0, 10.0)
     low_speed_mps: float = bounded(0.0, 100.0)
     low_speed_hold_factor: float = bounded(0.0, 10.0)
     lift_enabled: bool
@@ -180,8 +200,9 @@ def supervise(
     decel_mps2,
     rear_accel_mps2,
     params,
-    rear_departed=False,
-    reference_mps=np.inf,
+    rear_departed,
+    reference_mps,
+    sync_count,
 ):
     """Final valve command and the cause of a RELEASE it commands itself.
 
@@ -194,7 +215,7 @@ def supervise(
     command : int
         The CBM's command.
     rear_ok : bool
-        The reference comes from the rear wheel (else both functions are idle, but for the
+        The reference comes from the rear wheel (else the front-only safety net acts, and the
         deceleration limit of a departed rear wheel).
     slip : float
         Front-wheel slip estimate.
@@ -210,6 +231,9 @@ def supervise(
         turning with the bike (locked by the rear brake, or lifted; module docstring).
     reference_mps : float
         Reference (bike) speed; below ``low_speed_mps`` the low-speed slip hold applies.
+    sync_count : int
+        Sync points of the front-only reference so far (the front-only safety net's release
+        ends at the next one).
 
     Returns
     -------
@@ -218,11 +242,9 @@ def supervise(
         release, else CAUSE_NONE (a CBM release keeps its P-boundary cause).
     """
     if not rear_ok:
-        reset_supervisor(sup)
-        sup.time_s = time_s
-        if rear_departed and params.lift_enabled:
-            return _deceleration_limit(sup, command, decel_mps2, params)
-        return command, CAUSE_NONE
+        return _front_only(
+            sup, time_s, command, slip, peak_slip, decel_mps2, params, rear_departed, sync_count
+        )
     if params.net_enabled:
         if slip < params.net_slip_factor * peak_slip:
             if not np.isfinite(sup.slip_below_since_s):
@@ -274,6 +296,49 @@ def supervise(
     sup.time_s = time_s
     if sup.net_active:
         return COMMAND_RELEASE, CAUSE_SLIP_SAFETY_NET
+    return command, CAUSE_NONE
+
+
+@njit
+def _front_only(
+    sup, time_s, command, slip, peak_slip, decel_mps2, params, rear_departed, sync_count
+):
+    """Without the rear reference: the front-only safety net, a departed rear's limit."""
+    net_active = sup.net_active
+    net_since_s = sup.net_since_s
+    below_since_s = sup.slip_below_since_s
+    net_sync_count = sup.net_sync_count
+    reset_supervisor(sup)  # the functions of the rear reference are idle
+    sup.time_s = time_s
+    if params.front_net_enabled:
+        if slip < params.front_net_slip_factor * peak_slip:
+            if not np.isfinite(below_since_s):
+                below_since_s = time_s
+            if not net_active and time_s - below_since_s + 1e-9 >= params.net_time_s:
+                net_active = True
+                net_since_s = time_s
+                net_sync_count = sync_count
+        else:
+            below_since_s = np.inf
+        released_s = time_s - net_since_s + 1e-9
+        if net_active and (
+            (sync_count > net_sync_count and released_s >= params.net_min_release_s)
+            or released_s >= params.front_net_max_release_s
+        ):
+            net_active = False
+            below_since_s = np.inf
+        sup.net_active = net_active
+        sup.net_since_s = net_since_s
+        sup.slip_below_since_s = below_since_s
+        sup.net_sync_count = net_sync_count
+        if net_active:
+            return COMMAND_RELEASE, CAUSE_SLIP_SAFETY_NET
+        hold_factor = params.front_net_hold_factor
+        if command == COMMAND_APPLY and hold_factor > 0.0 and slip < hold_factor * peak_slip:
+            sup.slip_hold = True
+            command = COMMAND_HOLD
+    if rear_departed and params.lift_enabled:
+        return _deceleration_limit(sup, command, decel_mps2, params)
     return command, CAUSE_NONE
 
 

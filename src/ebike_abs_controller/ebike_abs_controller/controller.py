@@ -357,6 +357,12 @@ class ControllerSettings:
     # reference speed
     decel_filter_s: float = bounded(0.0, 1.0)
     grip_fraction: float = bounded(0.0, 1.0)
+    sync_spin_up_mps2: float = bounded(0.0, 1000.0, strict_min=True)
+    sync_end_mps2: float = bounded(-1000.0, 1000.0)
+    sync_end_fraction: float = bounded(0.0, 1.0)
+    sync_min_interval_s: float = bounded(0.0, 10.0)
+    sync_settle_s: float = bounded(0.0, 10.0, strict_min=True)
+    sync_decel_margin_mps2: float = bounded(0.0, 100.0)
     # friction estimate
     friction_initial: float = bounded(0.0, 2.0, strict_min=True)
     friction_min: float = bounded(0.0, 2.0, strict_min=True)
@@ -375,6 +381,10 @@ class ControllerSettings:
     slip_safety_net_min_release_s: float = bounded(0.0, 1.0)
     slip_hold_low_speed_mps: float = bounded(0.0, 100.0)
     slip_hold_low_speed_factor: float = bounded(0.0, 10.0)
+    front_only_safety_net: bool
+    front_only_safety_net_factor: float = bounded(0.0, 10.0)
+    front_only_safety_net_max_release_s: float = bounded(0.0, 10.0)
+    front_only_safety_net_hold_factor: float = bounded(0.0, 10.0)
     lift_off_protection: bool
     lift_off_hold_fraction: float = bounded(0.0, 2.0)
     lift_off_release_fraction: float = bounded(0.0, 2.0)
@@ -398,7 +408,7 @@ class ControllerSettings:
         ):
             if not isinstance(getattr(self, name), str):
                 raise ConfigError(f'{name}: expected a string, got {getattr(self, name)!r}')
-        for name in ('slip_safety_net', 'lift_off_protection'):
+        for name in ('slip_safety_net', 'front_only_safety_net', 'lift_off_protection'):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f'{name}: expected true/false, got {getattr(self, name)!r}')
         if self.mode not in MODES:
@@ -514,6 +524,12 @@ class ControllerSettings:
             fallback_decel_mps2=self.reference_decel_mps2,
             decel_filter_s=self.decel_filter_s,
             grip_fraction=self.grip_fraction,
+            sync_spin_up_mps2=self.sync_spin_up_mps2,
+            sync_end_mps2=self.sync_end_mps2,
+            sync_end_fraction=self.sync_end_fraction,
+            sync_min_interval_s=self.sync_min_interval_s,
+            sync_settle_s=self.sync_settle_s,
+            sync_decel_margin_mps2=self.sync_decel_margin_mps2,
         )
         friction = FrictionParams(
             gravity_mps2=vehicle.gravity_mps2,
@@ -536,6 +552,10 @@ class ControllerSettings:
             net_hold_factor=self.slip_safety_net_hold_factor,
             release_gate_factor=self.slip_release_gate_factor,
             net_min_release_s=self.slip_safety_net_min_release_s,
+            front_net_enabled=self.front_only_safety_net,
+            front_net_slip_factor=self.front_only_safety_net_factor,
+            front_net_max_release_s=self.front_only_safety_net_max_release_s,
+            front_net_hold_factor=self.front_only_safety_net_hold_factor,
             low_speed_mps=self.slip_hold_low_speed_mps,
             low_speed_hold_factor=self.slip_hold_low_speed_factor,
             lift_enabled=self.lift_off_protection,
@@ -701,6 +721,7 @@ def _bike_step(row, time_s, front, rear, params):
         rear_ok,
         rear_speed,
         row.rear.omega_dot_radps2 * rear_radius,
+        row.command == COMMAND_RELEASE,
         params.reference,
     )
     working = row.working_cbm
@@ -737,6 +758,7 @@ def _bike_step(row, time_s, front, rear, params):
         params.supervisor,
         rear_departed,
         reference_mps,
+        row.reference.sync_count,
     )
     if supervisor_cause != CAUSE_NONE:
         cause = supervisor_cause

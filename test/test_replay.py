@@ -224,11 +224,17 @@ def test_a_single_wheel_topic_of_any_name_is_the_front_wheel(tmp_path, capsys):
     speeds = locking_wheel(300)
     commands = [COMMAND_APPLY] * speeds.size
     write_wheel_bag(bag, ['/logger/ws'], speeds_radps=speeds, commands=commands)
-    code, summary, _ = run_replay(capsys, bag, '-p', 'k1_mps2:=500.0', '--output', tmp_path)
+    no_release = ('-p', 'k1_mps2:=500.0', '-p', 'front_only_safety_net:=false')
+    code, summary, _ = run_replay(capsys, bag, *no_release, '--output', tmp_path)
     assert code == 0 and summary['front_topic'] == '/logger/ws'
     assert summary['command_topic'] == '/bike/modulator/command'
     assert summary['command_match_fraction'] == 1.0, 'no release at k1 500: all APPLY'
     assert summary['first_differing_command_s'] is None
+    # front-only (no rear topic), the front-only safety net releases the locking wheel that no P
+    # boundary at k1 500 sees
+    code, summary, _ = run_replay(capsys, bag, '-p', 'k1_mps2:=500.0', '--output', tmp_path)
+    assert code == 0 and summary['releases'] >= 1
+    assert summary['command_match_fraction'] < 1.0
 
 
 def test_old_namespaced_episode_bags_are_found(tmp_path):

@@ -61,7 +61,7 @@
     sync_end_mps2: 0.0
     sync_end_fraction: 0.5
     sync_min_interval_s: 0.05
-    sync_settle_s: 0.25               # released this long without a spin-up: a sync point too
+    sync_settle_s: 0.1                # released this long without a spin-up: a sync point too
     sync_decel_margin_mps2: 0.5
     # friction estimate mu = a / (g lambda + a h_G / L) (table 2.3); schedules the gains
     friction_initial: 0.82            # before the first release (the wet entry)

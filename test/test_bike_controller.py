@@ -357,6 +357,7 @@ def supervisor_run(slips, decels, rear_accels, speeds=None, **overrides):
                 False,
                 speed,
                 0,
+                False,
             )
         )
     return out

@@ -75,7 +75,8 @@ def run_reference(time_s, wheel_mps, accel_mps2, releasing, **overrides):
 
 def test_sync_points_measure_the_bike_and_keep_the_reference_through_a_lock():
     time_s, bike, wheel, accel, releasing = ice_cycles()
-    speed, ref = run_reference(time_s, wheel, accel, releasing)
+    # (the valves release longer than the net would; no settled sync point after the spin-up's)
+    speed, ref = run_reference(time_s, wheel, accel, releasing, sync_settle_s=1.0)
     assert ref['sync_count'] == 4  # one per spin-up
     # taken where the acceleration has fallen to sync_end_fraction of its peak: sin(x pi/2) = 0.5
     # at a third of the peak slip, the same slip at every sync point
@@ -96,7 +97,9 @@ def test_sync_points_measure_the_bike_and_keep_the_reference_through_a_lock():
     assert np.all(speed[locked] > 0.75 * bike[locked])
     # without sync points (no spin-up ever arms one): round 1's bound, falling at 12 m/s^2
     # (2.4 m/s in the 0.2 s lock) towards the wheel's 0
-    old, old_ref = run_reference(time_s, wheel, accel, releasing, sync_spin_up_mps2=1000.0)
+    old, old_ref = run_reference(
+        time_s, wheel, accel, releasing, sync_spin_up_mps2=1000.0, sync_settle_s=1.0
+    )
     assert old_ref['sync_count'] == 0
     assert np.min(old[locked] / bike[locked]) < 0.5
 
@@ -106,7 +109,7 @@ def test_a_spin_up_cut_short_by_a_re_apply_is_no_sync_point():
     cut = releasing.copy()
     spin_ups = np.flatnonzero(np.diff(releasing.astype(int)) == 1) + 1
     cut[spin_ups[1] + 20 :] = False  # the second spin-up re-applied after 20 ms, and so on
-    _, ref = run_reference(time_s, wheel, accel, cut)
+    _, ref = run_reference(time_s, wheel, accel, cut, sync_settle_s=1.0)
     assert ref['sync_count'] == 1
     # a sync point that would mean braking harder than a_ref is no sync point either
     params = settings().controller_params('cbm').bike.reference.record()[()]
@@ -118,12 +121,34 @@ def test_a_spin_up_cut_short_by_a_re_apply_is_no_sync_point():
     assert state[0]['sync_count'] == 1 and state[0]['sync_speed_mps'] == 7.0
 
 
+def test_a_release_that_settles_without_a_spin_up_is_a_sync_point():
+    # a wheel freed by a bump before the release began: released, it rolls with the bike (slip
+    # -0.02) without spinning up; after sync_settle_s that is a sync point
+    settle_s = settings().sync_settle_s
+    time_s = np.arange(400) * PERIOD_S
+    bike = START_MPS - 2.0 * time_s
+    wheel = 0.98 * bike
+    accel = np.full(400, -2.0 * 0.98)
+    releasing = time_s >= 0.1
+    speed, ref = run_reference(time_s, wheel, accel, releasing)
+    # one sync point every sync_settle_s of release, the first at 0.1 s + sync_settle_s ...
+    assert ref['sync_count'] == int((time_s[-1] - 0.1 + 1e-9) // settle_s)
+    assert ref['sync_time_s'] == pytest.approx(0.1 + ref['sync_count'] * settle_s, abs=2e-3)
+    # ... and from the second on the deceleration between them (the wheel's: 0.98 x 2 m/s^2)
+    assert ref['sync_decel_mps2'] == pytest.approx(2.0 * 0.98, abs=0.05)
+    assert speed[-1] == pytest.approx(wheel[-1], abs=0.01)
+    # a wheel held locked while the caliper empties is no sync point
+    _, locked = run_reference(time_s, np.where(releasing, 0.0, wheel), accel * 0, releasing)
+    assert locked['sync_count'] == 0
+
+
 def test_a_spin_up_must_end_below_the_acceleration_that_armed_it():
     with pytest.raises(ConfigError, match='sync_end_mps2 6.0 must be below sync_spin_up_mps2 5'):
         settings(sync_end_mps2=6.0).controller_params('cbm')
 
 
-def front_only_commands(slips, sync_counts, command=COMMAND_APPLY, **overrides):
+def front_only_commands(slips, sync_counts, spinning_up=True, **overrides):
+    """The supervisor's commands front-only, the CBM saying APPLY; the wheel spinning up or not."""
     params = settings(**overrides).controller_params('cbm').as_array()['supervisor'][()]
     state = initial_supervisor_state(1)
     out = []
@@ -132,7 +157,7 @@ def front_only_commands(slips, sync_counts, command=COMMAND_APPLY, **overrides):
             supervise(
                 state[0],
                 k * PERIOD_S,
-                command,
+                COMMAND_APPLY,
                 False,
                 slip,
                 -0.39,
@@ -142,6 +167,7 @@ def front_only_commands(slips, sync_counts, command=COMMAND_APPLY, **overrides):
                 False,
                 5.0,
                 syncs,
+                spinning_up,
             )  # fmt: skip
         )
     return np.array([c for c, _ in out]), np.array([c for _, c in out])
@@ -151,8 +177,8 @@ def test_the_front_only_safety_net_releases_until_the_wheel_is_back_at_a_sync_po
     defaults = settings()
     threshold = defaults.front_only_safety_net_factor * -0.39
     hold_threshold = defaults.front_only_safety_net_hold_factor * -0.39
-    # the slip slides past the threshold, recovers at once (the reference still old), and the
-    # sync point comes 80 ms into the release
+    # the slip slides past the threshold, recovers at once while the wheel spins up (the
+    # reference still old), and the sync point comes 80 ms into the release
     slips = np.concatenate([np.linspace(0.0, 1.2 * threshold, 100), np.full(200, -0.01)])
     syncs = np.zeros(300, dtype=np.int64)
     syncs[190:] = 1
@@ -166,7 +192,12 @@ def test_the_front_only_safety_net_releases_until_the_wheel_is_back_at_a_sync_po
     # before the net: the pressure is held beyond the hold threshold
     assert np.all(commands[: int(np.argmax(slips < hold_threshold))] == COMMAND_APPLY)
     assert commands[int(np.argmax(slips < hold_threshold)) + 1] == COMMAND_HOLD
-    # no sync point ever: the release ends after front_only_safety_net_max_release_s
+    # a wheel that is not spinning up (it recovered before the release began: a bump): the
+    # release ends with the slip recovered, after slip_safety_net_min_release_s
+    commands, _ = front_only_commands(slips, np.zeros(300, dtype=np.int64), spinning_up=False)
+    released_ms = int(np.sum(commands == COMMAND_RELEASE))
+    assert released_ms == pytest.approx(defaults.slip_safety_net_min_release_s * 1e3, abs=1)
+    # no sync point ever while it spins up: the release ends after the longest one
     slips = np.concatenate([slips, np.full(300, -0.01)])
     commands, _ = front_only_commands(slips, np.zeros(600, dtype=np.int64))
     released_ms = int(np.sum(commands == COMMAND_RELEASE))

@@ -21,8 +21,13 @@ stable side of its peak: a road bump or sensor noise moved the wheel, not a run-
 front-only reference, which re-anchors at the sync points of the front wheel's spin-ups
 (:mod:`~ebike_abs_controller.reference_speed`). A slip estimate beyond ``front_net_slip_factor``
 times the peak slip for ``net_time_s`` releases (cause ``SLIP_SAFETY_NET``) until the wheel has
-spun up to the next sync point (the reference then measures the bike again) and at least
-``net_min_release_s`` has passed, or for at most ``front_net_max_release_s``. Ending the release
+spun up to the next sync point (the reference then measures the bike again), or its slip has
+recovered above ``net_recover_factor`` times the peak slip while it does not spin up (a wheel
+that had recovered before the release began: a bump), and at least ``net_min_release_s`` has
+passed; at most for ``front_net_max_release_s``. A slip beyond ``front_net_hold_factor`` times
+the peak slip turns APPLY into HOLD. (Holding only once the net has released in this stop, as
+the rear reference's low-speed margin does, kept the rough dry roads at ABS off's distance, but
+let a wet training road lock for 36 % of its stop instead of 20 %: not kept.) Ending the release
 at the slip recovery instead, as with the rear reference, re-applies before the wheel is back at
 the bike's speed: on ice each cycle then starts deeper (measured: slips -0.07, -0.14, -0.19,
 -0.24 at re-apply) until the wheel locks, and a locked wheel fires no P boundary. The slip hold,
@@ -203,6 +208,7 @@ def supervise(
     rear_departed,
     reference_mps,
     sync_count,
+    spinning_up,
 ):
     """Final valve command and the cause of a RELEASE it commands itself.
 
@@ -234,6 +240,8 @@ def supervise(
     sync_count : int
         Sync points of the front-only reference so far (the front-only safety net's release
         ends at the next one).
+    spinning_up : bool
+        The front wheel spins up (the front-only reference's spin-up detection).
 
     Returns
     -------
@@ -243,7 +251,16 @@ def supervise(
     """
     if not rear_ok:
         return _front_only(
-            sup, time_s, command, slip, peak_slip, decel_mps2, params, rear_departed, sync_count
+            sup,
+            time_s,
+            command,
+            slip,
+            peak_slip,
+            decel_mps2,
+            params,
+            rear_departed,
+            sync_count,
+            spinning_up,
         )
     if params.net_enabled:
         if slip < params.net_slip_factor * peak_slip:
@@ -301,7 +318,16 @@ def supervise(
 
 @njit
 def _front_only(
-    sup, time_s, command, slip, peak_slip, decel_mps2, params, rear_departed, sync_count
+    sup,
+    time_s,
+    command,
+    slip,
+    peak_slip,
+    decel_mps2,
+    params,
+    rear_departed,
+    sync_count,
+    spinning_up,
 ):
     """Without the rear reference: the front-only safety net, a departed rear's limit."""
     net_active = sup.net_active
@@ -321,8 +347,13 @@ def _front_only(
         else:
             below_since_s = np.inf
         released_s = time_s - net_since_s + 1e-9
+        # back at the bike: a new sync point, or the slip recovered with the wheel not spinning
+        # up (it had recovered before the release began: a bump, not a run-away)
+        back = sync_count > net_sync_count or (
+            slip > params.net_recover_factor * peak_slip and not spinning_up
+        )
         if net_active and (
-            (sync_count > net_sync_count and released_s >= params.net_min_release_s)
+            (back and released_s >= params.net_min_release_s)
             or released_s >= params.front_net_max_release_s
         ):
             net_active = False

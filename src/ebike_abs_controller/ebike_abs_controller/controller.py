@@ -759,6 +759,7 @@ def _bike_step(row, time_s, front, rear, params):
         rear_departed,
         reference_mps,
         row.reference.sync_count,
+        row.reference.spinning_up,
     )
     if supervisor_cause != CAUSE_NONE:
         cause = supervisor_cause

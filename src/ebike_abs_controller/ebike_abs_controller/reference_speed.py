@@ -27,12 +27,13 @@ measures the bike. A spin-up is armed when the rim acceleration exceeds ``sync_s
 the sample at which it falls to ``sync_end_fraction`` of the spin-up's peak acceleration (at
 least to ``sync_end_mps2``) is a sync point ``(t_s, v_s)``, with ``v_s = omega_f R_f`` (the
 wheel nears the bike's speed exponentially, its acceleration falling with its slip: waiting
-for 0 would keep a release going long after the wheel is back). Only a spin-up released all
-through counts (a re-apply ends a spin-up early, the wheel still slow), and a sync point that
-would mean a deceleration beyond ``a_ref`` is not one. A release that has gone on for
-``sync_settle_s`` without a spin-up (the wheel was not slow) leaves the wheel rolling with the
-bike: that is a sync point too, if the wheel turns at least half as fast as ``v_ref`` (not a
-wheel held locked while a full caliper empties). Two sync points at least
+for 0 would keep a release going long after the wheel is back). A spin-up counts only if the
+valves release at its end and did not apply again after they began to (a re-apply ends a
+spin-up early, the wheel still slow; one that began before the release, a wheel freed by a
+bump, counts), and a sync point that would mean a deceleration beyond ``a_ref`` is not one.
+A release that has gone on for ``sync_settle_s`` without a spin-up leaves the wheel rolling
+with the bike: that is a sync point too, if the wheel turns at least half as fast as ``v_ref``
+(not a wheel held locked while a full caliper empties). Two sync points at least
 ``sync_min_interval_s`` apart measure the bike's mean deceleration between them,
 ``a_s = (v_s,prev - v_s) / (t_s - t_s,prev)``, unless negative (a braked bike does not speed
 up: the earlier point was taken short of the bike; on a rough road this happens, and ``a_s = 0``
@@ -87,7 +88,8 @@ REFERENCE_STATE_DTYPE = np.dtype(
         ('front_faster', np.bool_),  # rear_ok, but the front was evidently faster: its reference
         ('spinning_up', np.bool_),  # the front wheel spins up (a sync point follows)
         ('spin_up_peak_mps2', np.float64),  # its highest rim acceleration so far
-        ('spin_up_released', np.bool_),  # the valves released all through it
+        ('spin_up_released', np.bool_),  # the valves have released during it
+        ('spin_up_cut', np.bool_),  # ... and applied again after that
         ('spin_up_done', np.bool_),  # its sync point is taken (no other until it is over)
         ('sync_count', np.int64),  # sync points so far
         ('sync_speed_mps', np.float64),  # v_s of the last sync point
@@ -176,7 +178,8 @@ def _track_sync_points(ref, time_s, front_speed_mps, front_accel_mps2, releasing
     elif not ref.spin_up_done:
         if not ref.spinning_up:
             ref.spin_up_peak_mps2 = 0.0
-            ref.spin_up_released = True
+            ref.spin_up_released = False
+            ref.spin_up_cut = False
         ref.spinning_up = True
         ref.spin_up_peak_mps2 = max(ref.spin_up_peak_mps2, front_accel_mps2)
     if not ref.spinning_up:
@@ -189,13 +192,15 @@ def _track_sync_points(ref, time_s, front_speed_mps, front_accel_mps2, releasing
             return False
         ref.released_since_s = time_s
         return _take_sync_point(ref, time_s, front_speed_mps, params)
-    ref.spin_up_released = ref.spin_up_released and releasing
+    # a re-apply after the release began cuts the spin-up short
+    ref.spin_up_cut = ref.spin_up_cut or (ref.spin_up_released and not releasing)
+    ref.spin_up_released = ref.spin_up_released or releasing
     end_mps2 = max(params.sync_end_mps2, params.sync_end_fraction * ref.spin_up_peak_mps2)
     if front_accel_mps2 > end_mps2:
         return False
     ref.spinning_up = False
     ref.spin_up_done = True  # one sync point per spin-up
-    if not ref.spin_up_released:
+    if ref.spin_up_cut or not releasing:
         return False  # the pressure came back before the wheel was up to speed
     return _take_sync_point(ref, time_s, front_speed_mps, params)
 

@@ -358,6 +358,7 @@ def supervisor_run(slips, decels, rear_accels, speeds=None, **overrides):
                 speed,
                 0,
                 False,
+                False,
             )
         )
     return out

@@ -147,7 +147,7 @@ def test_a_spin_up_must_end_below_the_acceleration_that_armed_it():
         settings(sync_end_mps2=6.0).controller_params('cbm')
 
 
-def front_only_commands(slips, sync_counts, spinning_up=True, **overrides):
+def front_only_commands(slips, sync_counts, spinning_up=True, measured=True, **overrides):
     """The supervisor's commands front-only, the CBM saying APPLY; the wheel spinning up or not."""
     params = settings(**overrides).controller_params('cbm').as_array()['supervisor'][()]
     state = initial_supervisor_state(1)
@@ -168,6 +168,7 @@ def front_only_commands(slips, sync_counts, spinning_up=True, **overrides):
                 5.0,
                 syncs,
                 spinning_up,
+                measured,
             )  # fmt: skip
         )
     return np.array([c for c, _ in out]), np.array([c for _, c in out])
@@ -192,6 +193,9 @@ def test_the_front_only_safety_net_releases_until_the_wheel_is_back_at_a_sync_po
     # before the net: the pressure is held beyond the hold threshold
     assert np.all(commands[: int(np.argmax(slips < hold_threshold))] == COMMAND_APPLY)
     assert commands[int(np.argmax(slips < hold_threshold)) + 1] == COMMAND_HOLD
+    # ... but only once the reference falls at a measured deceleration
+    commands, _ = front_only_commands(slips, syncs, measured=False)
+    assert np.all(commands[:first] == COMMAND_APPLY)
     # a wheel that is not spinning up (it recovered before the release began: a bump): the
     # release ends with the slip recovered, after slip_safety_net_min_release_s
     commands, _ = front_only_commands(slips, np.zeros(300, dtype=np.int64), spinning_up=False)
@@ -243,8 +247,8 @@ def test_front_only_the_wheel_no_longer_stays_locked_on_low_friction(front_only_
     off_m, _ = front_only_stops['none'][surface]
     assert locked_off > 0.25  # the front-only controller of before: locked much of the stop
     assert locked_on < 0.05  # issue 9's front-only target: at most 20 %
-    # the price, measured: 11-12 % longer than ABS off here (README "Running cbm on a bike")
-    assert distance_on < 1.2 * off_m
+    # the price, measured: 10-21 % longer than ABS off here (README "Running cbm on a bike")
+    assert distance_on < 1.25 * off_m
 
 
 def test_front_only_on_dry_the_safety_net_changes_nothing(front_only_stops):

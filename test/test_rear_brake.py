@@ -327,6 +327,7 @@ def lift_off_commands(decel_mps2, rear_ok, rear_departed):
             np.inf,
             0,
             False,
+            False,
         )  # fmt: skip
         for k in range(10)
     ][-1]

@@ -24,14 +24,19 @@ times the peak slip for ``net_time_s`` releases (cause ``SLIP_SAFETY_NET``) unti
 spun up to the next sync point (the reference then measures the bike again), or its slip has
 recovered above ``net_recover_factor`` times the peak slip while it does not spin up (a wheel
 that had recovered before the release began: a bump), and at least ``net_min_release_s`` has
-passed; at most for ``front_net_max_release_s``. A slip beyond ``front_net_hold_factor`` times
-the peak slip turns APPLY into HOLD. (Holding only once the net has released in this stop, as
-the rear reference's low-speed margin does, kept the rough dry roads at ABS off's distance, but
-let a wet training road lock for 36 % of its stop instead of 20 %: not kept.) Ending the release
-at the slip recovery instead, as with the rear reference, re-applies before the wheel is back at
-the bike's speed: on ice each cycle then starts deeper (measured: slips -0.07, -0.14, -0.19,
--0.24 at re-apply) until the wheel locks, and a locked wheel fires no P boundary. The slip hold,
-the release gate and the lift-off protection stay with the rear reference.
+passed; at most for ``front_net_max_release_s``. Ending the release at the slip recovery alone,
+as with the rear reference, re-applies before the wheel is back at the bike's speed: on ice each
+cycle then starts deeper (measured: slips -0.07, -0.14, -0.19, -0.24 at re-apply) until the
+wheel locks, and a locked wheel fires no P boundary.
+
+Once the reference falls at a measured deceleration (two sync points), a slip beyond
+``front_net_hold_factor`` times the peak slip turns APPLY into HOLD. Before that the reference
+falls at ``a_ref`` with the wheel, and a hold on its slip estimate could keep a pressure the ice
+tyre cannot take while the wheel slid slowly into lock, unseen (measured: one of 39 training
+stops locked 95 % of the time). Not kept (training roads): a hold limited in time (0.1-0.5 s,
+then APPLY until the next run-away, to measure the reference afresh), a hold that is no
+friction evidence, and holding only once the net has released in this stop. The release gate,
+the low-speed margin and the lift-off protection stay with the rear reference.
 
 **Low-speed slip hold.** Below ``low_speed_mps`` of reference speed the slip hold acts at
 ``low_speed_hold_factor`` x the peak slip instead of ``net_hold_factor``: a margin below the
@@ -209,6 +214,7 @@ def supervise(
     reference_mps,
     sync_count,
     spinning_up,
+    reference_measured,
 ):
     """Final valve command and the cause of a RELEASE it commands itself.
 
@@ -242,6 +248,9 @@ def supervise(
         ends at the next one).
     spinning_up : bool
         The front wheel spins up (the front-only reference's spin-up detection).
+    reference_measured : bool
+        The front-only reference falls at a measured deceleration (not at ``a_ref``): its slip
+        estimate may hold the pressure.
 
     Returns
     -------
@@ -261,6 +270,7 @@ def supervise(
             rear_departed,
             sync_count,
             spinning_up,
+            reference_measured,
         )
     if params.net_enabled:
         if slip < params.net_slip_factor * peak_slip:
@@ -328,6 +338,7 @@ def _front_only(
     rear_departed,
     sync_count,
     spinning_up,
+    reference_measured,
 ):
     """Without the rear reference: the front-only safety net, a departed rear's limit."""
     net_active = sup.net_active
@@ -365,7 +376,12 @@ def _front_only(
         if net_active:
             return COMMAND_RELEASE, CAUSE_SLIP_SAFETY_NET
         hold_factor = params.front_net_hold_factor
-        if command == COMMAND_APPLY and hold_factor > 0.0 and slip < hold_factor * peak_slip:
+        if (
+            reference_measured
+            and command == COMMAND_APPLY
+            and hold_factor > 0.0
+            and slip < hold_factor * peak_slip
+        ):
             sup.slip_hold = True
             command = COMMAND_HOLD
     if rear_departed and params.lift_enabled:

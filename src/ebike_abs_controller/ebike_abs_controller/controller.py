@@ -760,6 +760,7 @@ def _bike_step(row, time_s, front, rear, params):
         reference_mps,
         row.reference.sync_count,
         row.reference.spinning_up,
+        row.reference.sync_decel_count > 0,
     )
     if supervisor_cause != CAUSE_NONE:
         cause = supervisor_cause

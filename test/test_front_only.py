@@ -136,10 +136,29 @@ def test_a_release_that_settles_without_a_spin_up_is_a_sync_point():
     assert ref['sync_time_s'] == pytest.approx(0.1 + ref['sync_count'] * settle_s, abs=2e-3)
     # ... and from the second on the deceleration between them (the wheel's: 0.98 x 2 m/s^2)
     assert ref['sync_decel_mps2'] == pytest.approx(2.0 * 0.98, abs=0.05)
-    assert speed[-1] == pytest.approx(wheel[-1], abs=0.01)
+    # re-anchored at the last one, and falling at the margin since (the valves release)
+    last = int(round(ref['sync_time_s'] / PERIOD_S))
+    margin = settings().sync_decel_margin_mps2
+    expected = wheel[last] - margin * (time_s[-1] - time_s[last])
+    assert speed[-1] == pytest.approx(expected, abs=0.01)
     # a wheel held locked while the caliper empties is no sync point
     _, locked = run_reference(time_s, np.where(releasing, 0.0, wheel), accel * 0, releasing)
     assert locked['sync_count'] == 0
+
+
+def test_while_the_valves_release_the_reference_falls_no_faster_than_the_margin():
+    # wet -> ice: the wheel locks at 6 m/s and stays locked while the caliper empties (0.4 s)
+    time_s = np.arange(500) * PERIOD_S
+    wheel = np.where(time_s < 0.05, 6.0, 0.0)
+    releasing = time_s >= 0.05
+    margin = settings().sync_decel_margin_mps2
+    speed, _ = run_reference(time_s, wheel, np.zeros(500), releasing)
+    assert speed[-1] == pytest.approx(6.0 - margin * (time_s[-1] - 0.05), abs=0.01)
+    # not released (the CBM applying on a locked wheel): a_ref, 12 m/s^2, below the active speed
+    applied, _ = run_reference(time_s, wheel, np.zeros(500), np.zeros(500, dtype=bool))
+    locked_s = time_s - time_s[49]  # the last sample at 6 m/s
+    assert applied[100] == pytest.approx(6.0 - 12.0 * locked_s[100], abs=1e-6)
+    assert applied[-1] < settings().min_active_speed_mps
 
 
 def test_a_spin_up_must_end_below_the_acceleration_that_armed_it():

@@ -43,7 +43,13 @@ measured, the front-only reference re-anchors at each sync point and falls in be
 
     v_ref(t_k) = max(omega_f R_f, v_ref(t_k-1) - (a_s + margin) (t_k - t_k-1)),   v_ref(t_s) = v_s
 
-and its deceleration is ``a_s``. Without it a wheel locked on ice leaves ``v_ref`` falling at
+and its deceleration is ``a_s``. While the valves release, ``v_ref`` falls at no more than the
+margin: the brake is let off, and a wheel still locked then is on a road that cannot spin it up
+against what is left in the caliper, a low one (measured: after a wet -> ice jump a reference
+still falling at the wet road's deceleration, or at ``a_ref`` before any sync point, reached the
+CBM's active speed while the caliper emptied, and the wheel stayed locked to the stop; on a high
+road the released wheel spins up within 0.1 s and the next sync point re-anchors ``v_ref``).
+Without it a wheel locked on ice leaves ``v_ref`` falling at
 12 m/s^2 (the bike does 0.3-0.5) to the CBM's active speed within half a second, and a wheel
 that slides slowly into lock looks gripping (it slows no faster than ``a_ref``). The margin
 keeps ``v_ref`` from drifting above the bike between sync points (a slip estimate too deep);
@@ -278,6 +284,8 @@ def update_reference(
         slope = params.fallback_decel_mps2
         if synced:
             slope = min(ref.sync_decel_mps2 + params.sync_decel_margin_mps2, slope)
+        if releasing:  # the brake is let off: the bike hardly slows (module docstring)
+            slope = min(slope, params.sync_decel_margin_mps2)
         bound = ref.speed_mps - slope * elapsed_s
         speed = max(front_speed_mps, bound) if ref.started else front_speed_mps
         if synced and sync_point:

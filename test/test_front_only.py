@@ -266,7 +266,7 @@ def test_front_only_the_wheel_no_longer_stays_locked_on_low_friction(front_only_
     off_m, _ = front_only_stops['none'][surface]
     assert locked_off > 0.25  # the front-only controller of before: locked much of the stop
     assert locked_on < 0.05  # issue 9's front-only target: at most 20 %
-    # the price, measured: 10-21 % longer than ABS off here (README "Running cbm on a bike")
+    # the price, measured: 11-21 % longer than ABS off here (README "Running cbm on a bike")
     assert distance_on < 1.25 * off_m
 
 

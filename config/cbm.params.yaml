@@ -56,7 +56,7 @@
     # front-only sync points: a spin-up (rim acceleration above spin_up) that ends (at or below
     # end_mps2 and end_fraction x its peak) is a sync point, the wheel at the bike's speed; two at
     # least min_interval_s apart give the bike deceleration, and v_ref then falls at it + margin
-    # instead of reference_decel_mps2
+    # instead of reference_decel_mps2 (while the valves release: at most at the margin)
     sync_spin_up_mps2: 5.0
     sync_end_mps2: 0.0
     sync_end_fraction: 0.5
@@ -98,7 +98,9 @@
     front_only_safety_net: true
     front_only_safety_net_factor: 2.0
     front_only_safety_net_max_release_s: 0.3
-    front_only_safety_net_hold_factor: 0.2   # beyond this x the peak slip APPLY becomes HOLD (0: off)
+    # beyond hold_factor x the peak slip APPLY becomes HOLD, once v_ref falls at a measured
+    # deceleration (0: off)
+    front_only_safety_net_hold_factor: 0.2
     # lift-off protection (issue 11; rear reference only): bike deceleration against the pitch
     # limit g (1 - lambda) L / h_G = 7.35 m/s^2: HOLD at hold_fraction of it, RELEASE at
     # release_fraction; a rear wheel decelerating rear_drop_mps2 less than the bike near the

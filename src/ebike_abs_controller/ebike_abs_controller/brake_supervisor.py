@@ -190,13 +190,40 @@ def initial_supervisor_state(count: int) -> np.ndarray:
 @njit
 def reset_supervisor(sup):
     """Nothing active (after a fault or below the active speed)."""
+    _reset_net(sup)
+    _reset_rear_functions(sup)
+
+
+@njit
+def _reset_net(sup):
+    """The slip safety net idle (either reference's)."""
     sup.slip_below_since_s = np.inf
     sup.net_active = False
+
+
+@njit
+def _reset_rear_functions(sup):
+    """What only the rear reference drives, idle: slip hold, low-speed margin, lift-off."""
     sup.lift_release_until_s = -np.inf
     sup.lift_active = False
     sup.slip_hold = False
     sup.limit_seen = False
     sup.decel_peak_mps2 = 0.0
+
+
+@njit
+def _arm_net(sup, time_s, beyond, params):
+    """Time the slip ``beyond`` the net's threshold; True at the sample the net fires."""
+    if not beyond:
+        sup.slip_below_since_s = np.inf
+        return False
+    if not np.isfinite(sup.slip_below_since_s):
+        sup.slip_below_since_s = time_s
+    if sup.net_active or time_s - sup.slip_below_since_s + 1e-9 < params.net_time_s:
+        return False
+    sup.net_active = True
+    sup.net_since_s = time_s
+    return True
 
 
 @njit
@@ -273,14 +300,7 @@ def supervise(
             reference_measured,
         )
     if params.net_enabled:
-        if slip < params.net_slip_factor * peak_slip:
-            if not np.isfinite(sup.slip_below_since_s):
-                sup.slip_below_since_s = time_s
-            if not sup.net_active and time_s - sup.slip_below_since_s + 1e-9 >= params.net_time_s:
-                sup.net_active = True
-                sup.net_since_s = time_s
-        else:
-            sup.slip_below_since_s = np.inf
+        _arm_net(sup, time_s, slip < params.net_slip_factor * peak_slip, params)
         if (
             sup.net_active
             and slip > params.net_recover_factor * peak_slip
@@ -341,39 +361,25 @@ def _front_only(
     reference_measured,
 ):
     """Without the rear reference: the front-only safety net, a departed rear's limit."""
-    net_active = sup.net_active
-    net_since_s = sup.net_since_s
-    below_since_s = sup.slip_below_since_s
-    net_sync_count = sup.net_sync_count
-    reset_supervisor(sup)  # the functions of the rear reference are idle
+    _reset_rear_functions(sup)
     sup.time_s = time_s
-    if params.front_net_enabled:
-        if slip < params.front_net_slip_factor * peak_slip:
-            if not np.isfinite(below_since_s):
-                below_since_s = time_s
-            if not net_active and time_s - below_since_s + 1e-9 >= params.net_time_s:
-                net_active = True
-                net_since_s = time_s
-                net_sync_count = sync_count
-        else:
-            below_since_s = np.inf
-        released_s = time_s - net_since_s + 1e-9
+    if not params.front_net_enabled:
+        _reset_net(sup)
+    else:
+        if _arm_net(sup, time_s, slip < params.front_net_slip_factor * peak_slip, params):
+            sup.net_sync_count = sync_count
+        released_s = time_s - sup.net_since_s + 1e-9
         # back at the bike: a new sync point, or the slip recovered with the wheel not spinning
         # up (it had recovered before the release began: a bump, not a run-away)
-        back = sync_count > net_sync_count or (
+        back = sync_count > sup.net_sync_count or (
             slip > params.net_recover_factor * peak_slip and not spinning_up
         )
-        if net_active and (
+        if sup.net_active and (
             (back and released_s >= params.net_min_release_s)
             or released_s >= params.front_net_max_release_s
         ):
-            net_active = False
-            below_since_s = np.inf
-        sup.net_active = net_active
-        sup.net_since_s = net_since_s
-        sup.slip_below_since_s = below_since_s
-        sup.net_sync_count = net_sync_count
-        if net_active:
+            _reset_net(sup)
+        if sup.net_active:
             return COMMAND_RELEASE, CAUSE_SLIP_SAFETY_NET
         hold_factor = params.front_net_hold_factor
         if (

@@ -258,8 +258,9 @@ def update_reference(
     rear_speed_mps, rear_accel_mps2 : float
         Rear-wheel rim speed and acceleration estimates (ignored unless ``rear_ok``).
     releasing : bool
-        The valves release the front brake (the last command was RELEASE): only a spin-up
-        released all through is a sync point.
+        The valves release the front brake (the last command was RELEASE): a spin-up is a sync
+        point only if released at its end (and not re-applied after its release began), a
+        release that settles is one, and the front-only ``v_ref`` falls at most at the margin.
     params : record of REFERENCE_PARAMS_DTYPE
     """
     elapsed_s = time_s - ref.time_s if ref.started else 0.0
